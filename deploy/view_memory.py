@@ -1,0 +1,106 @@
+"""The learning flight's views, kept onboard as RIDF codes (memory.npz), and what a look
+learns from them: which stored view it matches best, and how familiar it is to the nest.
+
+    memory = memory_from_flight(read_flight("flight/"))        # all views, or radius_m
+    match = best_match(view_code(panorama), memory)            # perfect memory (Zeil 2003)
+    scale = familiarity_scale(memory)                          # difference per metre
+    metres = scale.distance_m(nest_difference(code, memory))   # the view-based range to nest
+
+Memory views are stored at their own gaze; the match turns the look's gaze onto the stored
+one (ridf.best_turn), so no compass is needed to use them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from homing.deploy import conventions as cv
+from homing.deploy.formats.calib import calibration_hash
+from homing.deploy.formats.learning_flight import Flight
+from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError
+from homing.deploy.ridf import best_turn, ridf, view_code
+from homing.deploy.unwarp import Unwarper
+
+
+def memory_from_flight(flight: Flight, radius_m: float | None = None) -> ViewMemory:
+    """Every view of the flight (or those within `radius_m` of the nest) as codes, unwarped
+    with the flight's own calibration."""
+    lens = flight.meta.lens
+    offsets = flight.positions_ned_m() - np.asarray(flight.meta.nest_ned_m, dtype=np.float64)
+    keep = np.arange(len(flight))
+    if radius_m is not None:
+        keep = keep[np.hypot(offsets[:, 0], offsets[:, 1]) <= radius_m]
+    if len(keep) == 0:
+        raise ViewMemoryError(f"{flight.folder}: no view within {radius_m} m of the nest")
+    unwarp = Unwarper(lens)
+    codes = np.stack([view_code(unwarp(flight.frame(int(i)))) for i in keep])
+    gaze = np.asarray(cv.gaze_yaw_rad(flight.yaws_rad()[keep], math.radians(lens.yaw_offset_deg)),
+                      dtype=np.float64)
+    return ViewMemory(codes, offsets[keep], gaze, calibration_hash(lens),
+                      {"source": str(flight.folder), "views": int(len(keep)),
+                       "radius_m": radius_m})
+
+
+@dataclass(frozen=True)
+class Match:
+    """The best stored view for a look: its index, how far the look's gaze must turn
+    clockwise to see it (degrees), the RMS difference there, and what that view says of home
+    in the look's own gaze frame (the stored view's relative home angle, turned back)."""
+
+    index: int
+    turn_deg: float
+    difference: float
+    relative_rad: float
+    distance_m: float        # the stored view's distance from the nest
+
+
+def best_match(code: NDArray, memory: ViewMemory) -> Match:
+    """Perfect memory: the rotation-invariant best match over all stored views."""
+    turns, diffs = best_turn(ridf(code, memory.codes))
+    i = int(np.argmin(diffs))
+    return match_of(memory, i, float(turns[i]), float(diffs[i]))
+
+
+def match_of(memory: ViewMemory, i: int, turn_deg: float, difference: float) -> Match:
+    off = memory.offsets_ne_m[i]
+    home = float(cv.bearing_rad(off, np.zeros(2)))
+    # the look's gaze is turn_deg counter-clockwise of the stored view's gaze
+    look_gaze = float(memory.gaze_yaw_rad[i]) - math.radians(turn_deg)
+    rel = float(cv.wrap_angle(home - look_gaze))
+    return Match(i, turn_deg, difference, rel, float(np.hypot(off[0], off[1])))
+
+
+def nest_difference(code: NDArray, memory: ViewMemory) -> float:
+    """The RIDF minimum against the view taken at the nest."""
+    _, diff = best_turn(ridf(code, memory.codes[memory.nest_index()]))
+    return float(diff[0])
+
+
+@dataclass(frozen=True)
+class FamiliarityScale:
+    """Nest difference per metre near the nest, fitted on the learning flight's own views
+    (difference = slope * distance, through the origin): the view-based range to the nest."""
+
+    slope_per_m: float
+    fit_radius_m: float
+    views: int
+
+    def distance_m(self, difference: float) -> float:
+        return difference / self.slope_per_m
+
+
+def familiarity_scale(memory: ViewMemory, fit_radius_m: float = 1.5) -> FamiliarityScale:
+    nest = memory.nest_index()
+    d = memory.distances_m
+    use = (d > 1e-6) & (d <= fit_radius_m)
+    use[nest] = False
+    if int(use.sum()) < 2:
+        raise ViewMemoryError(f"view memory: {int(use.sum())} views within {fit_radius_m} m "
+                              f"of the nest; the familiarity scale needs at least 2")
+    _, diffs = best_turn(ridf(memory.codes[nest], memory.codes[use]))
+    slope = float(np.sum(d[use] * diffs) / np.sum(d[use] ** 2))
+    return FamiliarityScale(slope, fit_radius_m, int(use.sum()))
