@@ -49,6 +49,7 @@ from homing.deploy.decisions import (
 from homing.deploy.engine import BlankView, InferenceRefused
 from homing.deploy.formats.homing_log import FrameStore, HomingLog
 from homing.deploy.pipeline import Look, Pipeline
+from homing.deploy.refine import ViewHoming
 from homing.deploy.status import StatusBoard
 from homing.deploy.unwarp import FrameError
 from homing.deploy.vehicle_link import TelemetryLike, VehicleLink
@@ -151,8 +152,10 @@ class HomingController:
     def __init__(self, vehicle: VehicleLink, camera: FrameSource, pipeline: Pipeline,
                  log: HomingLog, config: ControllerConfig, stop: threading.Event | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 status: StatusBoard | None = None, frames: FrameStore | None = None) -> None:
+                 status: StatusBoard | None = None, frames: FrameStore | None = None,
+                 view: ViewHoming | None = None) -> None:
         self.vehicle, self.camera, self.pipeline, self.log = vehicle, camera, pipeline, log
+        self.view = view          # homing by view (refine.py); None: by the network alone
         self.cfg = config
         self.status = status      # the live status (status page, NAMED_VALUE_FLOAT)
         self.frames = frames      # --save-frames: every look's raw frame, named in its line
@@ -354,7 +357,9 @@ class HomingController:
                                               self.cfg.step_origin_tol_m)
             record.update(step_from=origin_kind, step_from_ne=list(origin))
             decided = decide_look(look, tel.north_m, tel.east_m, self.history, self.cfg,
-                                  origin)
+                                  origin, self.view)
+            if decided.view is not None:
+                record.update(view=decided.view)
             if decided.decision == ARRIVED:
                 self._log_step(record, tel, frame, look, ARRIVED, command=None,
                                refusal=decided.refusal, arrival=decided.arrival)

@@ -22,10 +22,12 @@ from homing.deploy.options import (
     add_source_arguments,
     controller_config,
     gazes,
+    homing_method,
     link_config,
     status_options,
 )
 from homing.deploy.pipeline import Pipeline
+from homing.deploy.refine import ViewHoming
 from homing.deploy.session import camera_for, connect
 from homing.deploy.status import StatusBoard, StatusReporter, StatusServer
 from homing.deploy.vehicle_link import VehicleLink
@@ -58,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         link_config(args)
         address, rate_hz = status_options(args)
         lens = load_calibration(args.calib)
+        method = homing_method(args, lens)
         engine = InferenceEngine(args.model, lens, threads=args.threads)
         if k > 1 and not engine.multi_gaze:
             raise UsageError(f"--gazes {k}: {args.model} was exported before multi-gaze looks "
@@ -74,6 +77,9 @@ def run(args: argparse.Namespace) -> int:
               model_path=str(args.model.resolve()), calib_path=str(args.calib.resolve()),
               calib_hash=calibration_hash(lens), camera=args.camera, dry_run=config.dry_run,
               step_m=config.step_m, threads=args.threads, gazes=pipeline.gazes,
+              method=method.name, memory=None if args.memory is None else str(args.memory),
+              memory_path=None if args.memory is None else str(args.memory.resolve()),
+              adaptive_step=bool(method.view and method.view.adaptive_step),
               save_frames=None if frames is None else str(frames.folder.resolve()),
               decode_reduction=camera.reduction, controller=_controller_fields(config),
               config_file=None if args.config is None else str(args.config),
@@ -93,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
                 return ExitCode.ERROR
             outcome = _fly(args, vehicle, camera, pipeline, log, config, stop, board, frames,
-                           rate_hz)
+                           rate_hz, method.view)
         finally:
             if server is not None:
                 server.close()
@@ -139,7 +145,7 @@ def _hold_quietly(vehicle: VehicleLink, log: HomingLog) -> None:
 
 def _fly(args: argparse.Namespace, vehicle: VehicleLink, camera: Any, pipeline: Pipeline,
          log: HomingLog, config: ControllerConfig, stop: threading.Event, board: StatusBoard,
-         frames: FrameStore | None, rate_hz: float) -> Outcome:
+         frames: FrameStore | None, rate_hz: float, view: ViewHoming | None) -> Outcome:
     """The controller over a connected vehicle; an unexpected error holds, is logged and
     becomes the `error` outcome (exit 1)."""
     reporter = None
@@ -147,7 +153,7 @@ def _fly(args: argparse.Namespace, vehicle: VehicleLink, camera: Any, pipeline: 
         reporter = StatusReporter(board, vehicle, rate_hz,
                                   on_error=lambda text: log.write("warning", text=text)).start()
     controller = HomingController(vehicle, camera, pipeline, log, config, stop,
-                                  status=board, frames=frames)
+                                  status=board, frames=frames, view=view)
     try:
         return controller.run()
     except Exception as e:

@@ -5,6 +5,7 @@
     homing-onboard --config onboard.toml [--print-config | --check]
     homing-onboard record --mavlink ... --camera SRC --calib calib.yaml --out flight/
     homing-onboard replay --log homing.jsonl [--frames DIR] [--model other.onnx] [--calib ..]
+    homing-onboard memory flight/ --out memory.npz
     homing-onboard install-service [--user] [--config onboard.toml]
 
 Exit codes: 0 arrived, interrupted (SIGINT/SIGTERM) or the pilot took over; 1 unexpected error
@@ -28,6 +29,8 @@ TABLE = CommandTable(
                           config=True),
         "replay": Command("homing.deploy.replay", "run the pipeline again on a flight's frames",
                           config=True),
+        "memory": Command("homing.deploy.memory_cli",
+                          "keep a learning flight's views for homing by view (memory.npz)"),
         "install-service": Command("homing.deploy.service",
                                    "write a systemd unit running homing-onboard --config FILE"),
     },

@@ -11,12 +11,18 @@ command line layer prints it as one line with exit code 2.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from homing.deploy.controller import ControllerConfig
+from homing.deploy.conventions import DEFAULT_STEP_M
 from homing.deploy.decisions import ArrivalTest
+from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.cli import UsageError
+from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
+from homing.deploy.lens import LensModel
+from homing.deploy.refine import ViewHoming
 from homing.deploy.status import parse_address
 from homing.firmware_bridge.args import add_link_arguments, link_config_from_args
 
@@ -62,7 +68,18 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="flight log, one JSON line per step (homing.jsonl)")
     p.add_argument("--dry-run", action="store_true",
                    help="infer and log, but send no setpoint, mode change or arming")
-    p.add_argument("--step-m", type=float, default=0.25, help="homing step length (0.25 m)")
+    p.add_argument("--step-m", type=float, default=None,
+                   help="a fixed homing step length (default 0.25 m; homing by view adapts "
+                        "the step to the view's distance from home unless this is given)")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="view: the network's bearing far from home, the nest view's "
+                        "difference near it and for arrival (needs --memory; the default "
+                        "with it); network: the network's bearing and arrival test (the "
+                        "default without --memory); paper: the paper's method, one gaze and "
+                        "fixed 0.25 m steps")
+    p.add_argument("--memory", type=Path, default=None, metavar="NPZ",
+                   help="the learning flight's views (homing-onboard memory FLIGHT --out "
+                        "memory.npz), for --method view")
     p.add_argument("--max-steps", type=int, default=200, help="stop after N steps (200)")
     p.add_argument("--on-arrival", choices=("loiter", "land"), default="loiter",
                    help="what to do at home (loiter)")
@@ -124,7 +141,8 @@ def controller_config(args: argparse.Namespace) -> ControllerConfig:
     """The controller's settings from add_flight_arguments' options; UsageError."""
     try:
         return ControllerConfig(
-            step_m=args.step_m, max_steps=args.max_steps, min_confidence=args.min_confidence,
+            step_m=DEFAULT_STEP_M if args.step_m is None else args.step_m,
+            max_steps=args.max_steps, min_confidence=args.min_confidence,
             on_arrival=args.on_arrival, dry_run=args.dry_run, takeoff_alt_m=args.takeoff,
             inbound_ne=None if args.inbound is None else parse_pair(args.inbound, "--inbound"),
             inbound_speed_m_s=args.inbound_speed, max_frame_age_s=args.max_frame_age,
@@ -137,6 +155,43 @@ def controller_config(args: argparse.Namespace) -> ControllerConfig:
     except UsageError:
         raise
     except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+PAPER: Final = "paper"
+NETWORK: Final = "network"
+VIEW: Final = "view"
+METHODS: Final = (VIEW, NETWORK, PAPER)
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str                       # VIEW, NETWORK or PAPER
+    view: ViewHoming | None         # VIEW: the memory, its scale and the rules
+
+
+def homing_method(args: argparse.Namespace, lens: LensModel) -> Method:
+    """--method and --memory, checked (the memory against the calibration); UsageError."""
+    name = args.method or (VIEW if args.memory is not None else NETWORK)
+    if name == PAPER:
+        if args.gazes != 1 or args.step_m not in (None, DEFAULT_STEP_M):
+            raise UsageError("--method paper: one gaze and 0.25 m steps (drop --gazes/--step-m)")
+        return Method(name, None)
+    if name != VIEW:
+        if args.memory is not None:
+            raise UsageError(f"--memory is for --method view, not --method {name}")
+        return Method(name, None)
+    if args.memory is None:
+        raise UsageError("--method view needs --memory (homing-onboard memory FLIGHT --out "
+                         "memory.npz)")
+    try:
+        memory = load_view_memory(args.memory)
+        if memory.calibration_hash != calibration_hash(lens):
+            raise UsageError(f"--memory {args.memory}: made with calibration "
+                             f"{memory.calibration_hash[:12]}, not {args.calib}'s "
+                             f"{calibration_hash(lens)[:12]}")
+        return Method(name, ViewHoming.from_memory(memory, adaptive_step=args.step_m is None))
+    except ViewMemoryError as e:
         raise UsageError(str(e)) from None
 
 

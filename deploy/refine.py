@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError
-from homing.deploy.ridf import best_turn, ridf
+from homing.deploy.ridf import best_turn, ridf, view_code
+from homing.deploy.view_memory import best_match, nest_difference
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class RefineConfig:
     grid_m: float = 0.02
     prior_weight: float = 0.02   # residual units per (1 - cos) off the network's bearing
     far_fraction: float = 0.5    # far from home, step this fraction of the distance estimate
-    max_far_step_m: float = 1.0
+    max_far_step_m: float = 0.9   # under the bridge's 1 m step limit
 
 
 @dataclass
@@ -104,8 +105,12 @@ class RefineDecision:
 
 def refine_step(here_ne: tuple[float, float], gaze_yaw_rad: float, relative_rad: float,
                 nest_difference: float, cal: ViewCalibration, state: RefineState,
-                cfg: RefineConfig, step_m: float, distance_m: float | None = None
-                ) -> RefineDecision:
+                cfg: RefineConfig, step_m: float, distance_m: float | None = None,
+                origin_ne: tuple[float, float] | None = None) -> RefineDecision:
+    """One look's decision: arrived, a descent step towards the fitted nest, or the
+    network's step (`distance_m`: a range estimate for an adaptive step; None: `step_m`).
+    The look was taken at `here_ne` (the fit uses it); the step starts at `origin_ne`
+    (decisions.step_origin's choice; None: here)."""
     ratio = nest_difference / cal.d1
     bearing = float(cv.wrap_angle(gaze_yaw_rad + relative_rad))
     here = np.asarray(here_ne, dtype=np.float64)
@@ -117,17 +122,47 @@ def refine_step(here_ne: tuple[float, float], gaze_yaw_rad: float, relative_rad:
         state.ratios.append(ratio)
     pts = np.asarray(state.points_ne[-cfg.window:], dtype=np.float64).reshape(-1, 2)
     near = ratio <= cfg.near_ratio and len(pts) >= cfg.min_looks
+    apex = here
     if near:
         apex, _ = fit_apex(pts, np.asarray(state.ratios[-cfg.window:]), here, bearing, cfg)
-        vec = apex - here
-        dist = float(np.hypot(*vec))
-        yaw = math.atan2(vec[1], vec[0]) if dist > 1e-6 else bearing
-        length = min(dist, cfg.max_step_m)
-        mode = "descent"
+        yaw, length, mode = bearing, 0.0, "descent"
     else:
         yaw, length, mode = bearing, step_m, "network"
         if distance_m is not None:
             length = float(np.clip(cfg.far_fraction * distance_m, step_m, cfg.max_far_step_m))
-    target = here + length * np.array([math.cos(yaw), math.sin(yaw)])
+    start = here if origin_ne is None else np.asarray(origin_ne, dtype=np.float64)
+    if mode == "descent":   # aim at the apex from where the step starts
+        vec = apex - start
+        dist = float(np.hypot(*vec))
+        yaw = math.atan2(vec[1], vec[0]) if dist > 1e-6 else yaw
+        length = min(dist, cfg.max_step_m)
+    target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
     return RefineDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
                           mode, ratio)
+
+
+@dataclass(frozen=True)
+class ViewHoming:
+    """What a look needs to be decided by view: the memory, its scale and the rules."""
+
+    memory: ViewMemory
+    calibration: ViewCalibration
+    config: RefineConfig = field(default_factory=RefineConfig)
+    adaptive_step: bool = True     # False: the fixed --step-m far from home
+
+    @classmethod
+    def from_memory(cls, memory: ViewMemory, config: RefineConfig | None = None,
+                    adaptive_step: bool = True) -> ViewHoming:
+        return cls(memory, calibrate(memory), config or RefineConfig(), adaptive_step)
+
+
+@dataclass(frozen=True)
+class ViewEvidence:
+    nest_difference: float
+    match_distance_m: float    # the best-matching stored view's distance from the nest
+
+
+def view_evidence(view: ViewHoming, panorama: NDArray) -> ViewEvidence:
+    code = view_code(panorama)
+    return ViewEvidence(nest_difference(code, view.memory),
+                        best_match(code, view.memory).distance_m)

@@ -24,8 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
+from homing.deploy.formats.view_memory import CODE_COLS
 
-CODE_COLS: Final = 360
 CODE_ROWS: Final = 40
 _DEG_PER_CODE_COL: Final = 360.0 / CODE_COLS
 

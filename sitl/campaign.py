@@ -49,6 +49,7 @@ from homing.sitl.mission import (
     MissionConfig,
     Progress,
     add_mission_arguments,
+    build_memory,
     homing_outcome,
     pattern_offsets_ne,
     start_sitl,
@@ -89,6 +90,7 @@ class CampaignConfig:
     grid_spacing_m: float = 1.0
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()
+    method: str = "view"
 
     def __post_init__(self) -> None:
         checks = [
@@ -112,7 +114,7 @@ class CampaignConfig:
                              drift=self.drift, preset=self.preset, int8=self.int8,
                              max_steps=self.max_steps, camera_size=self.camera_size,
                              camera_fps=self.camera_fps, quiet=self.quiet,
-                             onboard_args=self.onboard_args)
+                             onboard_args=self.onboard_args, method=self.method)
 
 
 def starting_points_ne(count: int, radius_m: float) -> NDArray[np.float64]:
@@ -134,16 +136,18 @@ class RunSpec:
     flight: Path
     train_seed: int
     config: CampaignConfig
+    memory: Path | None = None  # the flight's view memory (--method view)
 
 
-def run_specs(cfg: CampaignConfig, flight: Path, shared_model: Path | None) -> list[RunSpec]:
+def run_specs(cfg: CampaignConfig, flight: Path, shared_model: Path | None,
+              memory: Path | None = None) -> list[RunSpec]:
     starts = starting_points_ne(cfg.starts, cfg.start_radius_m)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xCA4B]))
     yaws = rng.uniform(-math.pi, math.pi, cfg.runs)
     return [RunSpec(i, i % cfg.starts, (float(starts[i % cfg.starts][0]),
                                         float(starts[i % cfg.starts][1])),
                     float(cv.wrap_angle(yaws[i])), cfg.out / "runs" / f"{i:02d}",
-                    shared_model, flight, cfg.train_seed + i, cfg)
+                    shared_model, flight, cfg.train_seed + i, cfg, memory)
             for i in range(cfg.runs)]
 
 
@@ -224,7 +228,8 @@ def home_from(spec: RunSpec, model: Path, say: Callable[[str], None]) -> dict[st
             say(f"at starting point {spec.start_index} "
                 f"({math.hypot(*spec.start_ne_m):.1f} m out); homing")
             homing = visual_homing(sitl, model, spec.folder / "calib.yaml", spec.folder,
-                                   cfg.max_steps, nest, say, cfg.onboard_args)
+                                   cfg.max_steps, nest, say, cfg.onboard_args, cfg.method,
+                                   spec.memory)
     truth = read_truth(spec.folder / "truth.jsonl", missing_ok=True)
     track = truth_track(truth, homing["t_start_s"], homing["t_end_s"])
     outcome = homing_outcome(track, nest, homing["step_times_s"], homing["t_start_s"],
@@ -408,14 +413,15 @@ def run_campaign(cfg: CampaignConfig, command: str = PROG) -> tuple[CampaignSumm
     t0 = time.monotonic()
     flight = cfg.out / "flight"
     shared = cfg.model
-    if shared is None:
+    if shared is None or cfg.method == "view":
         say(f"rendering the {cfg.pattern} learning flight ({cfg.camera_size} px)")
         render_learning_flight(cfg, flight)
+    memory = build_memory(flight, cfg.out / "memory.npz") if cfg.method == "view" else None
     if shared is None and cfg.shared_network:
         say(f"training the shared network (homing-train --preset {cfg.preset})")
         shared = train_network(flight, cfg.out / "net", preset=cfg.preset, seed=cfg.train_seed,
                                int8=cfg.int8, echo=not cfg.quiet)
-    specs = run_specs(cfg, flight, shared)
+    specs = run_specs(cfg, flight, shared, memory)
     say(f"{len(specs)} runs on {cfg.executor} ({cfg.jobs} jobs)")
     results = execute(specs, cfg, say)
     summary = summarize(results, cfg.pattern)
@@ -459,7 +465,8 @@ def run(args: argparse.Namespace) -> int:
             shared_network=args.shared_network or args.model is not None, model=args.model,
             train_seed=args.train_seed, max_steps=args.max_steps, camera_size=args.camera_size,
             camera_fps=args.camera_fps, drift=args.drift, jobs=args.jobs,
-            executor=args.executor, address=args.address, quiet=args.quiet)
+            executor=args.executor, address=args.address, quiet=args.quiet,
+            method=args.method)
     except ValueError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2

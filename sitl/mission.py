@@ -53,6 +53,8 @@ SUCCESS_RADIUS_M: Final = 0.25      # issue 9: home = the true position within 0
 EDGE_M: Final = 5.0                 # the learning area's edge: half the 10 x 10 m grid
 WAYPOINT_TOL_M: Final = 0.05        # hover this close to a learning point before moving on
 VIEW_TOL_M: Final = 0.10            # a training view must be this close to its point
+# homing-onboard's --method choices (deploy.options.METHODS; a test pins the two together)
+METHODS: Final = ("view", "network", "paper")
 STAGES: Final = ("learning flight", "train + export", "outbound + inbound", "visual homing",
                  "outcome")
 
@@ -88,9 +90,11 @@ class MissionConfig:
     learning_speed_mps: float = 0.8        # 0: hover at each point (a summary.json key)
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()     # passed through to homing-onboard
+    method: str = "view"                   # homing-onboard --method (view needs a memory)
 
     def __post_init__(self) -> None:
         checks = [
+            (self.method in METHODS, f"--method {self.method!r}: one of {', '.join(METHODS)}"),
             (self.pattern in ("spiral", "grid"), f"--pattern {self.pattern!r}: spiral or grid"),
             (self.outbound_m >= 0 and math.isfinite(self.outbound_m),
              f"--outbound-m {self.outbound_m}: must be >= 0"),
@@ -421,16 +425,36 @@ def fly_out_and_back(gcs: GcsDriver, cfg: MissionConfig, say: Progress) -> dict[
     return times
 
 
+def build_memory(flight: Path, memory: Path) -> Path:
+    """`homing-onboard memory`: the learning flight's views for homing by view (reused when
+    the file is there)."""
+    if not memory.exists():
+        run_tool("homing-onboard", ["memory", flight, "--out", memory],
+                 memory.with_suffix(".log"), timeout_s=600)
+    return memory
+
+
+def method_args(method: str, memory: Path | None) -> list[str]:
+    """homing-onboard's --method (and --memory for homing by view)."""
+    if method == "view":
+        if memory is None:
+            raise ValueError("--method view needs the learning flight's view memory")
+        return ["--method", method, "--memory", str(memory)]
+    return ["--method", method]
+
+
 def visual_homing(sitl: SitlProcess, model: Path, calib: Path, folder: Path, max_steps: int,
                   nest_enu_m: tuple[float, float], say: Callable[[str], None],
-                  extra: tuple[str, ...] = ()) -> dict[str, Any]:
+                  extra: tuple[str, ...] = (), method: str = "network",
+                  memory: Path | None = None) -> dict[str, Any]:
     """`homing-onboard` on the vehicle's second endpoint until it stops; progress from its
     flight log and the truth file."""
     log = folder / "homing.jsonl"
     log.unlink(missing_ok=True)
     t0 = time.monotonic()
     args = ["--mavlink", sitl.peer_urls[1], "--camera", sitl.camera_url, "--model", model,
-            "--calib", calib, "--log", log, "--max-steps", str(max_steps), *extra]
+            "--calib", calib, "--log", log, "--max-steps", str(max_steps),
+            *method_args(method, memory), *extra]
     timeout_s = 60.0 + 15.0 * max_steps
     with ToolProcess("homing-onboard", args, folder / "onboard.log") as onboard:
         next_report = t0 + 10.0
@@ -514,7 +538,8 @@ def homing_outcome(track: NDArray[np.float64], nest_enu_m: tuple[float, float],
 
 
 def stage_homing(cfg: MissionConfig, world: World, model: Path, learning: dict[str, Any],
-                 say: Progress, times: dict[str, float]) -> dict[str, Any]:
+                 say: Progress, times: dict[str, float], memory: Path | None = None
+                 ) -> dict[str, Any]:
     """Stages 3 and 4 in one SITL session: the vehicle boots at the nest with drift."""
     folder = cfg.out / "homing"
     nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
@@ -532,7 +557,7 @@ def stage_homing(cfg: MissionConfig, world: World, model: Path, learning: dict[s
             legs["estimate_ne_m"] = (view.north_m, view.east_m)
         with say.stage_of(STAGES[3], times):
             run = visual_homing(sitl, model, calib, folder, cfg.max_steps, nest, say,
-                                cfg.onboard_args)
+                                cfg.onboard_args, cfg.method, memory)
     return {**legs, **run}
 
 
@@ -560,9 +585,12 @@ def run_mission(cfg: MissionConfig) -> MissionResult:
             learning = stage_learning(cfg, world, say)
         summary["learning"] = learning
         with say.stage_of(STAGES[1], times):
-            model = stage_train(cfg, cfg.out / "learning" / "flight", say)
+            flight = cfg.out / "learning" / "flight"
+            model = stage_train(cfg, flight, say)
+            memory = (build_memory(flight, cfg.out / "train" / "memory.npz")
+                      if cfg.method == "view" else None)
         summary["model"] = str(model)
-        homing = stage_homing(cfg, world, model, learning, say, times)
+        homing = stage_homing(cfg, world, model, learning, say, times, memory)
         with say.stage_of(STAGES[4], times):
             outcome = mission_outcome(cfg, world, homing)
         summary.update(outcome)
@@ -643,6 +671,9 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="odometry drift of the homing flight (homing-sitl run --drift; paper)")
     p.add_argument("--train-seed", type=int, default=0, help="homing-train --seed (0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--method", choices=METHODS, default="view",
+                   help="homing-onboard --method: view (default; the learning flight's views "
+                        "kept as a memory), network, or paper")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -671,7 +702,7 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         preset=args.preset, int8=args.int8, train_seed=args.train_seed,
         max_steps=args.max_steps, camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
-        learning_speed_mps=args.learning_speed, quiet=args.quiet)
+        learning_speed_mps=args.learning_speed, quiet=args.quiet, method=args.method)
 
 
 def print_outcome(summary: dict[str, Any], out: Path) -> None:

@@ -22,9 +22,10 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from homing.deploy.ridf import CODE_COLS
+from homing.deploy.conventions import COLUMNS_PER_DEG, PANO_COLS
 
 SCHEMA_VERSION: Final = 1
+CODE_COLS: Final = PANO_COLS // COLUMNS_PER_DEG   # a view code has one column per degree
 
 
 class ViewMemoryError(ValueError):

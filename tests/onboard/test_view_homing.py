@@ -1,0 +1,197 @@
+"""Homing by view (issue 16): the RIDF, the view memory file, the arrival test and the descent
+near home, on panoramas of the SITL forest (seed 1) rendered at known places."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from homing.deploy import conventions as cv
+from homing.deploy.decisions import ARRIVED, HOLD, STEP, LookHistory, decide_look
+from homing.deploy.formats.cli import UsageError
+from homing.deploy.formats.view_memory import (
+    ViewMemory,
+    ViewMemoryError,
+    load_view_memory,
+    save_view_memory,
+)
+from homing.deploy.options import METHODS, homing_method
+from homing.deploy.pipeline import Look
+from homing.deploy.refine import (
+    RefineConfig,
+    RefineState,
+    ViewHoming,
+    calibrate,
+    fit_apex,
+    refine_step,
+)
+from homing.deploy.ridf import best_turn, ridf, view_code
+from homing.deploy.view_memory import best_match, nest_difference
+from homing.sitl.mission import METHODS as SITL_METHODS
+from homing.sitl.patterns import spiral_offsets
+from homing.sitl.render import CameraPose, Renderer, default_lens
+from homing.sitl.world import build_world
+
+LENS = default_lens(480)
+
+
+@pytest.fixture(scope="module")
+def forest() -> tuple[Renderer, np.ndarray]:
+    world = build_world("forest", 1)
+    return Renderer(world, LENS), np.asarray(world.nest_enu_m, dtype=np.float64)
+
+
+def render(forest: tuple[Renderer, np.ndarray], offset_ne: tuple[float, float], yaw: float
+           ) -> np.ndarray:
+    renderer, nest = forest
+    east, north = nest + np.asarray(cv.enu_from_ned(offset_ne))
+    return renderer.panorama(CameraPose(float(east), float(north), yaw))
+
+
+@pytest.fixture(scope="module")
+def memory(forest: tuple[Renderer, np.ndarray]) -> ViewMemory:
+    """The spiral's first 32 views (out to 2 m), at northward yaw, as a learning flight has."""
+    offsets = spiral_offsets()[:32]
+    codes = np.stack([view_code(render(forest, tuple(o), 0.0)) for o in offsets])
+    return ViewMemory(codes, offsets.astype(np.float64), np.zeros(len(offsets)), "test-hash")
+
+
+# --- the RIDF and its sign convention ----------------------------------------------------------
+
+
+def test_ridf_finds_the_turn_of_a_rolled_view(forest: tuple[Renderer, np.ndarray]) -> None:
+    pano = render(forest, (0.0, 0.0), 0.0)
+    ref = view_code(pano)
+    # the same place with the gaze turned 30 degrees clockwise: turning it back (-30) matches
+    turned = view_code(cv.roll_gaze(pano, 30))
+    turn, diff = best_turn(ridf(turned, ref))
+    assert turn[0] == pytest.approx(-30.0, abs=0.3)
+    assert diff[0] < 0.05
+    # a view of the same place seen with the vehicle yawed 45 deg clockwise: gaze = ref - turn
+    yawed = view_code(render(forest, (0.0, 0.0), math.radians(45)))
+    turn, _ = best_turn(ridf(yawed, ref))
+    assert turn[0] == pytest.approx(-45.0, abs=2.0)
+
+
+def test_ridf_matches_a_direct_roll_computation() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(2, 8, 360)).astype(np.float32)
+    direct = [np.sqrt(np.mean((np.roll(a, -d, axis=1) - b) ** 2)) for d in range(360)]
+    np.testing.assert_allclose(ridf(a, b)[0], direct, rtol=1e-4, atol=1e-5)
+
+
+def test_view_code_is_blind_to_exposure(forest: tuple[Renderer, np.ndarray]) -> None:
+    pano = render(forest, (1.0, 0.0), 0.0)
+    dark = (pano.astype(np.float32) * 0.6).astype(np.uint8)
+    assert float(best_turn(ridf(view_code(dark), view_code(pano)))[1][0]) < 0.03
+
+
+# --- the memory file ------------------------------------------------------------------------------
+
+
+def test_memory_file_round_trip_and_errors(memory: ViewMemory, tmp_path: Path) -> None:
+    path = save_view_memory(memory, tmp_path / "memory.npz")
+    back = load_view_memory(path)
+    np.testing.assert_allclose(back.codes, memory.codes, atol=2e-3)   # stored as float16
+    np.testing.assert_array_equal(back.offsets_ne_m, memory.offsets_ne_m)
+    assert back.calibration_hash == "test-hash" and back.nest_index() == 0
+    np.savez(tmp_path / "bad.npz", codes=memory.codes)
+    with pytest.raises(ViewMemoryError, match="bad.npz: field 'offsets_ne_m' missing"):
+        load_view_memory(tmp_path / "bad.npz")
+    with pytest.raises(ViewMemoryError, match="no such view memory"):
+        load_view_memory(tmp_path / "absent.npz")
+
+
+# --- what the views say ---------------------------------------------------------------------------
+
+
+def test_perfect_memory_points_home_from_a_metre_out(forest: tuple[Renderer, np.ndarray],
+                                                     memory: ViewMemory) -> None:
+    yaw = math.radians(70)
+    for offset in ((1.2, 0.4), (-0.3, 1.3)):
+        match = best_match(view_code(render(forest, offset, yaw)), memory)
+        true_rel = cv.wrap_angle(cv.bearing_rad(offset, (0.0, 0.0)) - yaw)
+        assert abs(math.degrees(cv.wrap_angle(match.relative_rad - true_rel))) < 25
+        assert match.distance_m == pytest.approx(math.hypot(*offset), abs=0.5)
+
+
+def test_arrival_by_view_at_the_nest_and_none_at_two_metres(
+        forest: tuple[Renderer, np.ndarray], memory: ViewMemory) -> None:
+    cal = calibrate(memory)
+    cfg = RefineConfig()
+    ratios = {}
+    for d in (0.0, 0.5, 2.0):
+        ratios[d] = [nest_difference(view_code(render(forest, (d * math.cos(a), d * math.sin(a)),
+                                                      a + 1.0)), memory) / cal.d1
+                     for a in np.radians(np.arange(0, 360, 60))]
+    assert max(ratios[0.0]) <= cfg.arrive_ratio          # home at the nest, any yaw
+    assert min(ratios[0.5]) > cfg.arrive_ratio            # not at half a metre
+    assert min(ratios[2.0]) > cfg.near_ratio              # nor near home at 2 m
+    state = RefineState()
+    at_two = refine_step((2.0, 0.0), 0.0, math.pi, ratios[2.0][0] * cal.d1, cal, state, cfg,
+                         0.25, distance_m=2.0)
+    assert not at_two.arrived and at_two.mode == "network"
+    # the adaptive step: half the distance estimate, capped
+    assert math.dist(at_two.target_ne, (2.0, 0.0)) == pytest.approx(1.0 * 0.9, abs=1e-9)
+
+
+def test_the_cone_fit_finds_the_nest_from_looks_around_it() -> None:
+    rng = np.random.default_rng(0)
+    nest = np.array([0.3, -0.2])
+    pts = nest + rng.uniform(-0.6, 0.6, size=(6, 2))
+    ratios = 0.2 + 0.8 * np.hypot(*(pts - nest).T) + rng.normal(0, 0.01, 6)
+    apex, res = fit_apex(pts, ratios, pts[-1], math.atan2(*(nest - pts[-1])[::-1]),
+                         RefineConfig())
+    assert np.hypot(*(apex - nest)) < 0.08 and res < 0.03
+
+
+def _look(relative_rad: float, confidence: float, pano: np.ndarray) -> Look:
+    return Look(relative_rad, confidence, (confidence * math.cos(relative_rad),
+                                           confidence * math.sin(relative_rad)),
+                0.0, 0.0, relative_rad, {}, pano)
+
+
+class _Rules:
+    min_confidence = 0.3
+    step_m = 0.25
+    arrival = None
+
+
+def test_decide_look_by_view(forest: tuple[Renderer, np.ndarray], memory: ViewMemory) -> None:
+    view = ViewHoming.from_memory(memory)
+    home = decide_look(_look(0.5, 0.1, render(forest, (0.02, 0.0), 0.0)), 0.0, 0.0,
+                       LookHistory(), _Rules(), None, view)
+    assert home.decision == ARRIVED and home.view and home.view["mode"] == "arrived"
+    far = render(forest, (0.0, 2.0), 0.0)
+    held = decide_look(_look(-math.pi / 2, 0.1, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                       view)
+    assert held.decision == HOLD and "low confidence" in (held.refusal or "")
+    step = decide_look(_look(-math.pi / 2, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                       view)
+    assert step.decision == STEP and step.plan is not None
+    assert step.plan.yaw_rad == pytest.approx(-math.pi / 2)
+    assert step.plan.east_m < 2.0 - 0.25                    # a longer step than --step-m
+
+
+# --- the options ----------------------------------------------------------------------------------
+
+
+def _args(**kw: object) -> argparse.Namespace:
+    base = {"method": None, "memory": None, "gazes": 1, "step_m": None, "calib": "calib.yaml"}
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_method_options(memory: ViewMemory, tmp_path: Path) -> None:
+    assert homing_method(_args(), LENS).name == "network"
+    with pytest.raises(UsageError, match="--method view needs --memory"):
+        homing_method(_args(method="view"), LENS)
+    with pytest.raises(UsageError, match="--method paper: one gaze"):
+        homing_method(_args(method="paper", gazes=9), LENS)
+    path = save_view_memory(memory, tmp_path / "m.npz")
+    with pytest.raises(UsageError, match="made with calibration test-hash"):
+        homing_method(_args(memory=path), LENS)
+    assert SITL_METHODS == METHODS
