@@ -16,7 +16,7 @@ import numpy as np
 
 from homing.deploy.conventions import homing_step
 from homing.deploy.pipeline import Look
-from homing.deploy.refine import RefineState, ViewHoming, refine_step, view_evidence
+from homing.deploy.refine import ViewHoming, decide_by_view
 from homing.deploy.vehicle_link import TelemetryLike
 
 GUIDED: Final = "GUIDED"
@@ -170,7 +170,6 @@ class LookHistory:
     points_ne: list[tuple[float, float]] = field(default_factory=list)
     bearings_rad: list[float] = field(default_factory=list)
     confidences: list[float] = field(default_factory=list)
-    near_home: RefineState = field(default_factory=RefineState)   # homing by view
 
 
 @dataclass(frozen=True)
@@ -202,7 +201,7 @@ def decide_look(look: Look, north_m: float, east_m: float, history: LookHistory,
     `homing-onboard replay` both decide here, so a replay with the same model reproduces the
     flight's decisions exactly."""
     if view is not None:
-        return decide_look_by_view(look, north_m, east_m, history, cfg, origin_ne, view)
+        return decide_look_by_view(look, north_m, east_m, cfg, origin_ne, view)
     reason = look_refusal(look, cfg.min_confidence)
     if reason is None or "low confidence" in reason:
         history.points_ne.append((north_m, east_m))
@@ -218,29 +217,25 @@ def decide_look(look: Look, north_m: float, east_m: float, history: LookHistory,
     return LookDecision(STEP, None, None, plan_step(start[0], start[1], look, cfg.step_m))
 
 
-def decide_look_by_view(look: Look, north_m: float, east_m: float, history: LookHistory,
-                        cfg: LookRules, origin_ne: tuple[float, float] | None,
-                        view: ViewHoming) -> LookDecision:
-    """Homing by view (refine.py): home when the look matches the nest view closely enough,
-    the nest difference's descent near home, and far away the network's bearing with a step
-    adapted to the best-matching stored view's distance. The network's low confidence holds
-    only far from home: near it, confidence collapses by design and the view decides."""
+def decide_look_by_view(look: Look, north_m: float, east_m: float, cfg: LookRules,
+                        origin_ne: tuple[float, float] | None, view: ViewHoming
+                        ) -> LookDecision:
+    """Homing by view (refine.py): home when the look matches the nest view closely enough or
+    localises at the nest, a straight step to the nest from where it localises near home, and
+    farther out the network's bearing with an adaptive step. The network's low confidence
+    holds only far out: near home its confidence collapses by design and the views decide."""
     if look.panorama is None:
         raise ValueError("homing by view needs the look's panorama")
     reason = look_refusal(look, cfg.min_confidence)
     if reason and "low confidence" not in reason:
         return LookDecision(HOLD, reason, None, None)
-    ev = view_evidence(view, look.panorama)
-    d = refine_step((north_m, east_m), look.gaze_yaw_rad, look.relative_rad, ev.nest_difference,
-                    view.calibration, history.near_home, view.config, cfg.step_m,
-                    ev.match_distance_m if view.adaptive_step else None, origin_ne)
-    evidence = {"mode": d.mode, "nest_ratio": round(d.ratio, 4),
-                "nest_difference": round(ev.nest_difference, 4),
-                "match_distance_m": round(ev.match_distance_m, 3)}
+    d = decide_by_view(view, look.panorama, (north_m, east_m), look.gaze_yaw_rad,
+                       look.relative_rad, cfg.step_m, origin_ne)
+    evidence = {"mode": d.mode, **d.evidence}
     if d.arrived:
-        return LookDecision(ARRIVED, None,
-                            f"home by view: nest difference {d.ratio:.2f} x its 1 m value "
-                            f"<= {view.config.arrive_ratio:g}", None, evidence)
+        where = ("localised at the nest" if "nest_offset_n_m" in d.evidence else
+                 f"nest difference {d.nest_ratio:.2f} x its 1 m value")
+        return LookDecision(ARRIVED, None, f"home by view: {where}", None, evidence)
     if reason and d.mode == "network":
         return LookDecision(HOLD, reason, None, None, evidence)
     return LookDecision(STEP, None, None, StepPlan(d.yaw_rad, d.target_ne[0], d.target_ne[1]),

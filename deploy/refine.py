@@ -1,20 +1,24 @@
-"""Near-home refinement and arrival by view (issue 16): the nest view's rotational image
-difference (RIDF) as the arrival test, and its descent for the last metre.
+"""Homing by view (issue 16): the learning flight's views decide the last metre and the arrival,
+where the network cannot.
 
 The network's home-vector field has a sink a few decimetres from the nest (the learning
 flight's views near the nest are few and one-sided), and its confidence collapses there, so
-neither its bearing nor its confidence can say "home". The nest view can: its RIDF minimum
-grows monotonically with the distance from the nest over the first metre or two (Zeil et al.
-2003). So, per look:
+neither its bearing nor its confidence can say "home". The stored views can (Zeil et al. 2003:
+the rotational image difference, RIDF, grows with the distance between two views). Per look:
 
-- the difference D to the nest view, in units of D1, the median difference of the learning
-  flight's views about 1 m from the nest (`calibrate`: a familiarity scale for this place);
-- D <= `arrive_ratio` * D1: home;
-- D <= `near_ratio` * D1: near home; the nest is where a cone D = b + k |p - c| fits the
-  recent near-home looks (their odometry positions p and differences D) best; the
-  fit's apex c is the step's target, the network's bearing breaking the mirror ambiguity of
-  looks taken along a line;
-- farther: the network's step.
+- the nest ratio: the RIDF minimum against the view taken at the nest, in units of D1, the
+  median difference of the learning flight's views about 1 m from the nest (`calibrate`);
+- nest ratio <= `arrive_ratio`: home;
+- nest ratio <= `near_ratio` (about half a metre out): the look is *localised* against the
+  stored views within `anchor_radius_m` of the nest: the point whose distances to them best
+  explain the look's differences to them, through the difference-vs-distance profile of the
+  learning flight's own pairs of views (`difference_profile`, `localise`). The step goes
+  from there straight to the nest; a position within `arrive_m` of it is home;
+- farther out: the network's bearing, with a step of `far_fraction` of the best-matching
+  stored view's distance from the nest (an adaptive step, at least --step-m).
+
+Measured in an offline closed loop (12 starts 5 m out, forest seeds 1-2, spiral and grid):
+12/12 home every time, 9 looks on average, 0.05-0.08 m from the nest (docs/homing.md).
 """
 
 from __future__ import annotations
@@ -50,119 +54,157 @@ def calibrate(memory: ViewMemory, band_m: tuple[float, float] = (0.7, 1.3)) -> V
     return ViewCalibration(float(np.median(diffs)), int(use.sum()))
 
 
+# --- localisation against the stored views near the nest ---------------------------------------
+
+
+@dataclass(frozen=True)
+class DifferenceProfile:
+    """How the RIDF minimum between two views grows with the distance between them, from
+    the learning flight's pairs of views (median per distance bin, made non-decreasing);
+    `at(r)` interpolates it (linearly to 0 at r = 0 below the first bin)."""
+
+    r_m: NDArray[np.float64]
+    difference: NDArray[np.float64]
+
+    def at(self, r: NDArray) -> NDArray[np.float64]:
+        return np.interp(r, np.r_[0.0, self.r_m], np.r_[0.0, self.difference])
+
+
+def difference_profile(memory: ViewMemory, max_r_m: float = 2.0, bin_m: float = 0.1,
+                       anchors: NDArray | None = None) -> DifferenceProfile:
+    idx = np.flatnonzero(memory.distances_m <= max_r_m) if anchors is None else anchors
+    r_all, d_all = [], []
+    for a in idx:
+        others = idx[idx > a]
+        if len(others) == 0:
+            continue
+        r = np.hypot(*(memory.offsets_ne_m[others] - memory.offsets_ne_m[a]).T)
+        use = others[r <= max_r_m]
+        if len(use) == 0:
+            continue
+        _, diffs = best_turn(ridf(memory.codes[a], memory.codes[use]))
+        r_all.append(r[r <= max_r_m])
+        d_all.append(diffs)
+    if not r_all:
+        raise ViewMemoryError("view memory: no pairs of views to build a difference profile")
+    r, d = np.concatenate(r_all), np.concatenate(d_all)
+    edges = np.arange(0.0, max_r_m + bin_m, bin_m)
+    centres, medians = [], []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = (r >= lo) & (r < hi)
+        if sel.sum() >= 2:
+            centres.append(float(np.median(r[sel])))
+            medians.append(float(np.median(d[sel])))
+    return DifferenceProfile(np.asarray(centres), np.maximum.accumulate(np.asarray(medians)))
+
+
+def localise(code: NDArray, memory: ViewMemory, anchors: NDArray, profile: DifferenceProfile,
+             search_m: float = 1.5, coarse_m: float = 0.1, fine_m: float = 0.02
+             ) -> tuple[NDArray[np.float64], float]:
+    """Where the look was taken, relative to the nest (north, east): the point whose
+    distances to the anchor views best explain the look's differences to them, through the
+    profile plus one offset per look (a changed light or a noisier camera raises them all).
+    A coarse grid over +-search_m, then a fine one around its best point; (point, rms)."""
+    _, diffs = best_turn(ridf(code, memory.codes[anchors]))
+    off = memory.offsets_ne_m[anchors]
+
+    def best(centre: NDArray, half_m: float, step_m: float) -> tuple[NDArray, float]:
+        span = np.arange(-half_m, half_m + 1e-9, step_m)
+        gn, ge = np.meshgrid(centre[0] + span, centre[1] + span, indexing="ij")
+        cands = np.stack([gn.ravel(), ge.ravel()], axis=1)
+        r = np.hypot(cands[:, None, 0] - off[None, :, 0], cands[:, None, 1] - off[None, :, 1])
+        resid = diffs[None, :] - profile.at(r)
+        cost = ((resid - resid.mean(axis=1, keepdims=True)) ** 2).mean(axis=1)
+        i = int(np.argmin(cost))
+        return cands[i], float(np.sqrt(cost[i]))
+
+    rough, _ = best(np.zeros(2), search_m, coarse_m)
+    return best(rough, coarse_m, fine_m)
+
+
 @dataclass(frozen=True)
 class RefineConfig:
-    arrive_ratio: float = 0.33
-    near_ratio: float = 0.7
-    window: int = 8              # near-home looks the cone is fitted to
-    min_looks: int = 3
-    max_step_m: float = 0.25
-    search_m: float = 1.0        # apex candidates within this of the look
-    grid_m: float = 0.02
-    prior_weight: float = 0.02   # residual units per (1 - cos) off the network's bearing
-    far_fraction: float = 0.5    # far from home, step this fraction of the distance estimate
-    max_far_step_m: float = 0.9   # under the bridge's 1 m step limit
+    arrive_ratio: float = 0.33      # nest ratio at most this: home
+    near_ratio: float = 0.7         # nest ratio at most this: localise against the views
+    arrive_m: float = 0.08          # a localised position this close to the nest: home
+    max_near_step_m: float = 0.5
+    anchor_radius_m: float = 1.5    # the stored views a look is localised against
+    far_fraction: float = 0.5       # far out, step this fraction of the distance estimate
+    max_far_step_m: float = 0.9     # under the bridge's 1 m step limit
 
-
-@dataclass
-class RefineState:
-    points_ne: list[tuple[float, float]] = field(default_factory=list)
-    ratios: list[float] = field(default_factory=list)
-
-
-def fit_apex(points_ne: NDArray, ratios: NDArray, here_ne: NDArray, bearing_rad: float,
-             cfg: RefineConfig) -> tuple[NDArray[np.float64], float]:
-    """The apex c of D = b + k |p - c| (k > 0, b >= 0) that fits the looks best, with a
-    penalty on apexes off the network's bearing; (c, rms residual)."""
-    span = np.arange(-cfg.search_m, cfg.search_m + 1e-9, cfg.grid_m)
-    cn, ce = np.meshgrid(here_ne[0] + span, here_ne[1] + span, indexing="ij")
-    cands = np.stack([cn.ravel(), ce.ravel()], axis=1)                     # (C, 2)
-    r = np.hypot(cands[:, None, 0] - points_ne[None, :, 0],
-                 cands[:, None, 1] - points_ne[None, :, 1])                # (C, N)
-    y = ratios[None, :]
-    rm, ym = r.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
-    var = ((r - rm) ** 2).sum(axis=1, keepdims=True)
-    k = np.where(var > 1e-12, ((r - rm) * (y - ym)).sum(axis=1, keepdims=True)
-                 / np.maximum(var, 1e-12), 0.0)
-    k = np.maximum(k, 0.0)
-    b = np.maximum(ym - k * rm, 0.0)
-    res = np.sqrt(((b + k * r - y) ** 2).mean(axis=1))
-    heading = np.arctan2(cands[:, 1] - here_ne[1], cands[:, 0] - here_ne[0])
-    off = 1.0 - np.cos(heading - bearing_rad)
-    score = res + cfg.prior_weight * off
-    i = int(np.argmin(score))
-    return cands[i], float(res[i])
-
-
-@dataclass(frozen=True)
-class RefineDecision:
-    arrived: bool
-    yaw_rad: float
-    target_ne: tuple[float, float]
-    mode: str                  # "network", "descent" or "arrived"
-    ratio: float
-
-
-def refine_step(here_ne: tuple[float, float], gaze_yaw_rad: float, relative_rad: float,
-                nest_difference: float, cal: ViewCalibration, state: RefineState,
-                cfg: RefineConfig, step_m: float, distance_m: float | None = None,
-                origin_ne: tuple[float, float] | None = None) -> RefineDecision:
-    """One look's decision: arrived, a descent step towards the fitted nest, or the
-    network's step (`distance_m`: a range estimate for an adaptive step; None: `step_m`).
-    The look was taken at `here_ne` (the fit uses it); the step starts at `origin_ne`
-    (decisions.step_origin's choice; None: here)."""
-    ratio = nest_difference / cal.d1
-    bearing = float(cv.wrap_angle(gaze_yaw_rad + relative_rad))
-    here = np.asarray(here_ne, dtype=np.float64)
-    if ratio <= cfg.arrive_ratio:
-        return RefineDecision(True, gaze_yaw_rad, (float(here[0]), float(here[1])),
-                              "arrived", ratio)
-    if ratio <= cfg.near_ratio:
-        state.points_ne.append((float(here[0]), float(here[1])))
-        state.ratios.append(ratio)
-    pts = np.asarray(state.points_ne[-cfg.window:], dtype=np.float64).reshape(-1, 2)
-    near = ratio <= cfg.near_ratio and len(pts) >= cfg.min_looks
-    apex = here
-    if near:
-        apex, _ = fit_apex(pts, np.asarray(state.ratios[-cfg.window:]), here, bearing, cfg)
-        yaw, length, mode = bearing, 0.0, "descent"
-    else:
-        yaw, length, mode = bearing, step_m, "network"
-        if distance_m is not None:
-            length = float(np.clip(cfg.far_fraction * distance_m, step_m, cfg.max_far_step_m))
-    start = here if origin_ne is None else np.asarray(origin_ne, dtype=np.float64)
-    if mode == "descent":   # aim at the apex from where the step starts
-        vec = apex - start
-        dist = float(np.hypot(*vec))
-        yaw = math.atan2(vec[1], vec[0]) if dist > 1e-6 else yaw
-        length = min(dist, cfg.max_step_m)
-    target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
-    return RefineDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
-                          mode, ratio)
+    def __post_init__(self) -> None:
+        if not 0 < self.arrive_ratio < self.near_ratio:
+            raise ValueError(f"refine: need 0 < arrive_ratio < near_ratio, got "
+                             f"{self.arrive_ratio}, {self.near_ratio}")
+        if not (self.arrive_m > 0 and self.max_near_step_m > 0 and self.anchor_radius_m > 0
+                and 0 < self.far_fraction <= 1 and self.max_far_step_m > 0):
+            raise ValueError("refine: distances and fractions must be positive")
 
 
 @dataclass(frozen=True)
 class ViewHoming:
-    """What a look needs to be decided by view: the memory, its scale and the rules."""
+    """What a look needs to be decided by view: the memory, its scales and the rules."""
 
     memory: ViewMemory
     calibration: ViewCalibration
-    config: RefineConfig = field(default_factory=RefineConfig)
+    anchors: NDArray[np.int64]
+    profile: DifferenceProfile
+    config: RefineConfig = field(default_factory=lambda: RefineConfig())
     adaptive_step: bool = True     # False: the fixed --step-m far from home
 
     @classmethod
     def from_memory(cls, memory: ViewMemory, config: RefineConfig | None = None,
                     adaptive_step: bool = True) -> ViewHoming:
-        return cls(memory, calibrate(memory), config or RefineConfig(), adaptive_step)
+        cfg = config or RefineConfig()
+        anchors = np.flatnonzero(memory.distances_m <= cfg.anchor_radius_m)
+        if len(anchors) < 3:
+            raise ViewMemoryError(f"view memory: {len(anchors)} views within "
+                                  f"{cfg.anchor_radius_m} m of the nest; localising needs 3")
+        return cls(memory, calibrate(memory), anchors,
+                   difference_profile(memory, anchors=anchors), cfg, adaptive_step)
 
 
 @dataclass(frozen=True)
-class ViewEvidence:
-    nest_difference: float
-    match_distance_m: float    # the best-matching stored view's distance from the nest
+class ViewDecision:
+    arrived: bool
+    yaw_rad: float
+    target_ne: tuple[float, float]
+    mode: str                  # "network", "localised" or "arrived"
+    nest_ratio: float
+    evidence: dict[str, float]
 
 
-def view_evidence(view: ViewHoming, panorama: NDArray) -> ViewEvidence:
+def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, float],
+                   gaze_yaw_rad: float, relative_rad: float, step_m: float,
+                   origin_ne: tuple[float, float] | None = None) -> ViewDecision:
+    """One look's decision (module docstring). The look was taken at `here_ne` (local NED
+    estimate); a step starts at `origin_ne` (decisions.step_origin's choice; None: here)."""
+    cfg = view.config
     code = view_code(panorama)
-    return ViewEvidence(nest_difference(code, view.memory),
-                        best_match(code, view.memory).distance_m)
+    ratio = nest_difference(code, view.memory) / view.calibration.d1
+    start = np.asarray(here_ne if origin_ne is None else origin_ne, dtype=np.float64)
+    evidence: dict[str, float] = {"nest_ratio": round(ratio, 4)}
+    if ratio <= cfg.arrive_ratio:
+        return ViewDecision(True, gaze_yaw_rad, (float(here_ne[0]), float(here_ne[1])),
+                            "arrived", ratio, evidence)
+    if ratio <= cfg.near_ratio:
+        est, rms = localise(code, view.memory, view.anchors, view.profile)
+        dist = float(np.hypot(*est))
+        evidence.update(nest_offset_n_m=round(float(est[0]), 3),
+                        nest_offset_e_m=round(float(est[1]), 3), localise_rms=round(rms, 4))
+        if dist <= cfg.arrive_m:
+            return ViewDecision(True, gaze_yaw_rad, (float(here_ne[0]), float(here_ne[1])),
+                                "arrived", ratio, evidence)
+        yaw, length, mode = math.atan2(-est[1], -est[0]), min(dist, cfg.max_near_step_m), \
+            "localised"
+    else:
+        yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
+        if view.adaptive_step:
+            far = best_match(code, view.memory).distance_m
+            evidence["match_distance_m"] = round(far, 3)
+            length = float(np.clip(cfg.far_fraction * far, step_m, cfg.max_far_step_m))
+    target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
+    return ViewDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
+                        mode, ratio, evidence)
+
+

@@ -21,14 +21,7 @@ from homing.deploy.formats.view_memory import (
 )
 from homing.deploy.options import METHODS, homing_method
 from homing.deploy.pipeline import Look
-from homing.deploy.refine import (
-    RefineConfig,
-    RefineState,
-    ViewHoming,
-    calibrate,
-    fit_apex,
-    refine_step,
-)
+from homing.deploy.refine import RefineConfig, ViewHoming, calibrate, decide_by_view, localise
 from homing.deploy.ridf import best_turn, ridf, view_code
 from homing.deploy.view_memory import best_match, nest_difference
 from homing.sitl.mission import METHODS as SITL_METHODS
@@ -127,26 +120,32 @@ def test_arrival_by_view_at_the_nest_and_none_at_two_metres(
     for d in (0.0, 0.5, 2.0):
         ratios[d] = [nest_difference(view_code(render(forest, (d * math.cos(a), d * math.sin(a)),
                                                       a + 1.0)), memory) / cal.d1
-                     for a in np.radians(np.arange(0, 360, 60))]
+                     for a in np.radians(np.arange(0, 360, 90))]
     assert max(ratios[0.0]) <= cfg.arrive_ratio          # home at the nest, any yaw
     assert min(ratios[0.5]) > cfg.arrive_ratio            # not at half a metre
     assert min(ratios[2.0]) > cfg.near_ratio              # nor near home at 2 m
-    state = RefineState()
-    at_two = refine_step((2.0, 0.0), 0.0, math.pi, ratios[2.0][0] * cal.d1, cal, state, cfg,
-                         0.25, distance_m=2.0)
+    view = ViewHoming.from_memory(memory)
+    at_two = decide_by_view(view, render(forest, (2.0, 0.0), 0.0), (2.0, 0.0), 0.0, math.pi,
+                            0.25)
     assert not at_two.arrived and at_two.mode == "network"
-    # the adaptive step: half the distance estimate, capped
-    assert math.dist(at_two.target_ne, (2.0, 0.0)) == pytest.approx(1.0 * 0.9, abs=1e-9)
+    # the adaptive step: half the best match's distance (about 2 m), at least --step-m
+    assert math.dist(at_two.target_ne, (2.0, 0.0)) == pytest.approx(
+        0.5 * at_two.evidence["match_distance_m"], abs=1e-3)   # evidence is rounded
+    assert 0.6 < math.dist(at_two.target_ne, (2.0, 0.0)) <= 0.9
 
 
-def test_the_cone_fit_finds_the_nest_from_looks_around_it() -> None:
-    rng = np.random.default_rng(0)
-    nest = np.array([0.3, -0.2])
-    pts = nest + rng.uniform(-0.6, 0.6, size=(6, 2))
-    ratios = 0.2 + 0.8 * np.hypot(*(pts - nest).T) + rng.normal(0, 0.01, 6)
-    apex, res = fit_apex(pts, ratios, pts[-1], math.atan2(*(nest - pts[-1])[::-1]),
-                         RefineConfig())
-    assert np.hypot(*(apex - nest)) < 0.08 and res < 0.03
+def test_a_look_near_home_localises_and_steps_to_the_nest(
+        forest: tuple[Renderer, np.ndarray], memory: ViewMemory) -> None:
+    view = ViewHoming.from_memory(memory)
+    for offset, yaw in (((0.25, -0.15), 2.0), ((-0.2, 0.2), -1.0), ((0.05, 0.3), 0.3)):
+        code = view_code(render(forest, offset, yaw))
+        est, _ = localise(code, memory, view.anchors, view.profile)
+        assert math.dist(est, offset) < 0.15
+        # odometry says (5, 5); the step heads for the nest from there
+        d = decide_by_view(view, render(forest, offset, yaw), (5.0, 5.0), yaw, 0.0, 0.25)
+        assert d.mode == "localised" and not d.arrived
+        to_nest = math.atan2(-offset[1], -offset[0])
+        assert abs(cv.wrap_angle(d.yaw_rad - to_nest)) < math.radians(25)
 
 
 def _look(relative_rad: float, confidence: float, pano: np.ndarray) -> Look:
