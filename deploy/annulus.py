@@ -582,6 +582,71 @@ def _pool(rims: Sequence[RimPoints]) -> RimPoints:
                      np.concatenate([r.inlier for r in rims]))
 
 
+# Evidence that a frame shows rims where a calibration puts them. The spoke search alone is no
+# evidence: with its narrow windows, the strongest edge of plain scene texture or of noise lands
+# within tolerance of any circle on 45-49% of the spokes (measured on rim-less full-disc SITL
+# renders and on uniform noise), above MIN_INLIER_FRACTION. A rim is an edge that goes all the
+# way round *and* separates the textured band from a smooth ring, so both are measured.
+# Measured (tests/calibrate/test_check_evidence.py): the real Kogeto frame's rims 1.97 (inner)
+# and 3.8 (outer), SITL donuts 4-42; full-disc renders and the real frame checked at circles
+# inside its band at most 1.69 for one rim, 1.56 for the geometric mean of both.
+MIN_RIM_CONTRAST = 1.5       # each rim
+MIN_ANNULUS_CONTRAST = 2.0   # geometric mean of both rims
+RIM_EDGE_WINDOW = 0.02       # the rim's edge is looked for within +-2% of its radius (>= 2 px)
+RIM_TEXTURE_GUARD = 0.015    # texture is compared 1.5%..7.5% of the radius either side
+RIM_TEXTURE_SPAN = 0.06
+# A calibration disagrees with the frame beyond the tolerances of a multi-frame fit.
+CHECK_CENTER_TOL_FRACTION = 0.01   # of the outer radius, at least 2 px
+CHECK_RADIUS_TOL_FRACTION = 0.02
+
+
+@dataclass(frozen=True)
+class RimEvidence:
+    """How clearly one rim shows at a given radius (ratios; about 1 where there is no rim)."""
+
+    edge_contrast: float      # E(r) at the rim over E(r)'s median inside the band
+    texture_contrast: float   # T(r) on the band's side over T(r) on the other side
+
+    @property
+    def contrast(self) -> float:
+        """The rim contrast: geometric mean of the two (a smooth sky next to the inner rim
+        gives no texture drop, but a strong edge)."""
+        return math.sqrt(max(self.edge_contrast, 0.0) * max(self.texture_contrast, 0.0))
+
+
+def _median_between(radii: FloatArray, values: FloatArray, lo: float, hi: float) -> float | None:
+    keep = (radii >= lo) & (radii <= hi)
+    return float(np.median(values[keep])) if keep.any() else None
+
+
+def _ratio(num: float, den: float) -> float:
+    return 0.0 if num <= 0.0 else num / max(den, 1e-6)
+
+
+def rim_evidence(p: _Profiles, radius_inner_px: float, radius_outer_px: float
+                 ) -> tuple[RimEvidence, RimEvidence]:
+    """(inner, outer) evidence at the given radii, from profiles around the given centre.
+    Where the far side of a rim lies outside the frame its texture contrast is 1 (unknown)."""
+    width = radius_outer_px - radius_inner_px
+    base = _median_between(p.radii_px, p.sharpness, radius_inner_px + 0.1 * width,
+                           radius_outer_px - 0.1 * width) or 0.0
+    found = []
+    for radius, band_side in ((radius_inner_px, 1.0), (radius_outer_px, -1.0)):
+        reach = max(2.0, RIM_EDGE_WINDOW * radius)
+        near = np.abs(p.radii_px - radius) <= reach
+        edge = float(p.sharpness[near].max()) if near.any() else 0.0
+
+        def texture(side: float, radius: float = radius) -> float | None:
+            a = radius * (1 + side * RIM_TEXTURE_GUARD)
+            b = radius * (1 + side * (RIM_TEXTURE_GUARD + RIM_TEXTURE_SPAN))
+            return _median_between(p.radii_px, p.texture, min(a, b), max(a, b))
+
+        inside, outside = texture(band_side), texture(-band_side)
+        tex = 1.0 if inside is None or outside is None else _ratio(inside, outside)
+        found.append(RimEvidence(_ratio(edge, base), tex))
+    return found[0], found[1]
+
+
 @dataclass(frozen=True)
 class AnnulusCheck:
     """A given calibration against the rims found on a frame near it."""
@@ -593,22 +658,60 @@ class AnnulusCheck:
     rms_outer_px: float
     inlier_fraction_inner: float
     inlier_fraction_outer: float
+    rim_contrast_inner: float        # RimEvidence.contrast at the calibration's circles
+    rim_contrast_outer: float
+    radius_inner_px: float           # the calibration's, for the tolerances
+    radius_outer_px: float
 
     def as_dict(self) -> dict[str, float]:
-        return {k: round(float(v), 4) for k, v in self.__dict__.items()}
+        return {k: round(float(v), 4) for k, v in self.__dict__.items()
+                if k not in ("radius_inner_px", "radius_outer_px")}
+
+    def problems(self) -> list[str]:
+        """What is wrong, in words: absent evidence first (then the offsets mean nothing)."""
+        missing = [f"no {name} rim at the calibration's circle (rim contrast {c:.2f}, need "
+                   f"{MIN_RIM_CONTRAST:g})"
+                   for name, c in (("inner", self.rim_contrast_inner),
+                                   ("outer", self.rim_contrast_outer)) if c < MIN_RIM_CONTRAST]
+        both = math.sqrt(self.rim_contrast_inner * self.rim_contrast_outer)
+        if not missing and both < MIN_ANNULUS_CONTRAST:
+            missing.append(f"the rims are too faint to be an annulus (rim contrast {both:.2f} "
+                           f"for both, need {MIN_ANNULUS_CONTRAST:g})")
+        found = min(self.inlier_fraction_inner, self.inlier_fraction_outer)
+        if found < MIN_INLIER_FRACTION:
+            missing.append(f"a rim was found on only {100 * found:.0f}% of the spokes "
+                           f"(need {100 * MIN_INLIER_FRACTION:.0f}%)")
+        if missing:
+            return missing
+        wrong = []
+        center_tol = max(2.0, CHECK_CENTER_TOL_FRACTION * self.radius_outer_px)
+        if self.center_offset_px > center_tol:
+            wrong.append(f"the rims' centre is {self.center_offset_px:.1f} px from the "
+                         f"calibration's (tolerance {center_tol:.1f} px)")
+        for name, error, radius in (
+                ("inner", self.radius_inner_error_px, self.radius_inner_px),
+                ("outer", self.radius_outer_error_px, self.radius_outer_px)):
+            tol = max(1.0, CHECK_RADIUS_TOL_FRACTION * radius)
+            if abs(error) > tol:
+                wrong.append(f"the {name} rim is {error:+.1f} px from the calibration's radius "
+                             f"(tolerance {tol:.1f} px)")
+        return wrong
 
 
 def check_annulus(frame: NDArray, center_x_px: float, center_y_px: float,
                   radius_inner_px: float, radius_outer_px: float) -> AnnulusCheck:
-    """Find the rims near a calibration's circles on `frame` and measure the calibration."""
+    """Find the rims near a calibration's circles on `frame` and measure the calibration, with
+    the evidence that there are rims at all (AnnulusCheck.problems says what is wrong)."""
     gray = _as_gray(frame)
     problem = _contrast_problem(gray)
     if problem:
         raise AnnulusNotFound(problem)
     prep = _prepare(gray)
+    profiles = radial_profiles(prep.work, prep.scale, center_x_px, center_y_px)
+    inner_ev, outer_ev = rim_evidence(profiles, radius_inner_px, radius_outer_px)
     # Start from the rims the profiles show near the calibration's circles (the strongest edge
     # near a rim may be a bezel's), then narrow windows so that the search cannot jump to it.
-    rims = rims_from_profiles(radial_profiles(prep.work, prep.scale, center_x_px, center_y_px))
+    rims = rims_from_profiles(profiles)
     if rims is None or abs(rims[0] / radius_inner_px - 1) > 0.05 or \
             abs(rims[1] / radius_outer_px - 1) > 0.05:
         rims = (radius_inner_px, radius_outer_px)
@@ -630,4 +733,8 @@ def check_annulus(frame: NDArray, center_x_px: float, center_y_px: float,
         rms_outer_px=rms(fresh.outer, radius_outer_px),
         inlier_fraction_inner=f.residuals.inlier_fraction_inner,
         inlier_fraction_outer=f.residuals.inlier_fraction_outer,
+        rim_contrast_inner=inner_ev.contrast,
+        rim_contrast_outer=outer_ev.contrast,
+        radius_inner_px=radius_inner_px,
+        radius_outer_px=radius_outer_px,
     )

@@ -3,10 +3,15 @@
     homing-calibrate FRAME [FRAME ...] --out calib.yaml [--preview preview.png]
                      [--flip/--no-flip] [--yaw-offset-deg X] [--elevation-deg MIN MAX]
     homing-calibrate --check calib.yaml FRAME [FRAME ...]
+    homing-calibrate --center CX,CY --radii RIN,ROUT --image-size W,H --out calib.yaml
+                     [FRAME ...] [--preview preview.png] [--flip/--no-flip] [--yaw-offset DEG]
 
 FRAME is an image file or a video file (evenly spaced frames are sampled from it). The fit sees
 the centre and the rims; the mirror's sense of rotation, the camera's mounting yaw and the
-elevations at the rims it cannot see, so they come from the options.
+elevations at the rims it cannot see, so they come from the options. A known geometry
+(--center, --radii, --image-size) is written as given, without a search; a FRAME is then
+optional and only used for the preview. Pixel coordinates have their origin at the centre of
+the top-left pixel: a 1024 px wide image's centre is x = 511.5.
 """
 
 from __future__ import annotations
@@ -96,16 +101,56 @@ def read_frames(paths: Sequence[str], video_frames: int = DEFAULT_VIDEO_FRAMES
 # --- calibration ----------------------------------------------------------------------------
 
 
-def lens_from_fit(fit: AnnulusFit, image_size: tuple[int, int], *, flip: bool,
-                  yaw_offset_deg: float, elevation_deg: tuple[float, float] | None) -> LensModel:
+def lens_from_geometry(center: tuple[float, float], radii: tuple[float, float],
+                       image_size: tuple[int, int], *, flip: bool, yaw_offset_deg: float,
+                       elevation_deg: Sequence[float] | None) -> LensModel:
     """The calibrated lens; the elevation range defaults to LensModel's."""
-    width, height = image_size
     kwargs: dict[str, float] = {}
     if elevation_deg is not None:
         kwargs = {"elevation_min_deg": elevation_deg[0], "elevation_max_deg": elevation_deg[1]}
-    return LensModel(width, height, fit.center_x_px, fit.center_y_px, fit.radius_inner_px,
-                     fit.radius_outer_px, flip=flip, yaw_offset_deg=yaw_offset_deg,
-                     **kwargs)  # type: ignore[arg-type]
+    return LensModel(image_size[0], image_size[1], center[0], center[1], radii[0], radii[1],
+                     flip=flip, yaw_offset_deg=yaw_offset_deg, **kwargs)  # type: ignore[arg-type]
+
+
+def lens_from_fit(fit: AnnulusFit, image_size: tuple[int, int], *, flip: bool,
+                  yaw_offset_deg: float, elevation_deg: Sequence[float] | None) -> LensModel:
+    return lens_from_geometry((fit.center_x_px, fit.center_y_px),
+                              (fit.radius_inner_px, fit.radius_outer_px), image_size, flip=flip,
+                              yaw_offset_deg=yaw_offset_deg, elevation_deg=elevation_deg)
+
+
+def _numbers(text: str, flag: str, count: int) -> tuple[float, ...]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        names = {2: "two numbers A,B"}[count]
+        raise CalibrateError(f"{flag}: expected {names}, got {text!r}")
+    return values
+
+
+def known_geometry(center: str, radii: str, image_size: str) -> tuple[
+        tuple[float, float], tuple[float, float], tuple[int, int]]:
+    """--center CX,CY --radii RIN,ROUT --image-size W,H -> checked values; errors name the flag."""
+    cx, cy = _numbers(center, "--center", 2)
+    r_in, r_out = _numbers(radii, "--radii", 2)
+    w_f, h_f = _numbers(image_size, "--image-size", 2)
+    if w_f != int(w_f) or h_f != int(h_f) or w_f < 1 or h_f < 1:
+        raise CalibrateError(f"--image-size: expected whole positive pixels W,H, got "
+                             f"{image_size!r}")
+    w, h = int(w_f), int(h_f)
+    if not 0 < r_in < r_out:
+        raise CalibrateError(f"--radii: need 0 < RIN < ROUT, got {r_in:g},{r_out:g}")
+    if not (0 <= cx <= w - 1 and 0 <= cy <= h - 1):
+        raise CalibrateError(f"--center: ({cx:g}, {cy:g}) lies outside the {w} x {h} image of "
+                             f"--image-size (pixel centres run 0..{w - 1} and 0..{h - 1})")
+    reach = min(cx, cy, w - 1 - cx, h - 1 - cy)
+    if r_out > reach + 1.0:  # as LensModel: a rim may touch the frame's edge by a pixel
+        raise CalibrateError(f"--radii: the outer circle ({r_out:g} px) leaves the {w} x {h} "
+                             f"image around --center ({cx:g}, {cy:g}); at most {reach + 1.0:g}")
+    return (cx, cy), (r_in, r_out), (w, h)
 
 
 def residuals_document(fit: AnnulusFit, outcomes: Sequence[FrameOutcome]) -> dict[str, object]:
@@ -192,14 +237,21 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="homing-calibrate", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("frames", nargs="+", metavar="FRAME", help="raw frames: images or videos")
+    p.add_argument("frames", nargs="*", metavar="FRAME", help="raw frames: images or videos")
     p.add_argument("--out", type=Path, help="calibration file to write (calib.yaml)")
     p.add_argument("--preview", type=Path, help="PNG: fitted circles + unwarped panorama")
     p.add_argument("--check", type=Path, metavar="CALIB",
-                   help="print the residuals of this calibration on the frames instead")
+                   help="measure this calibration on the frames instead; fails where the frames "
+                        "show no rims at its circles or rims elsewhere")
+    p.add_argument("--center", metavar="CX,CY",
+                   help="known annulus centre (px; origin at the top-left pixel's centre): "
+                        "write the geometry as given, no search")
+    p.add_argument("--radii", metavar="RIN,ROUT", help="known inner and outer radius (px)")
+    p.add_argument("--image-size", metavar="W,H", help="raw frame size of the known geometry")
     p.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
                    help="the mirror reverses the sense of rotation (default: yes, a Kogeto Dot)")
-    p.add_argument("--yaw-offset-deg", type=float, default=0.0,
+    p.add_argument("--yaw-offset-deg", "--yaw-offset", dest="yaw_offset_deg", type=float,
+                   default=0.0, metavar="DEG",
                    help="camera forward relative to the vehicle's forward, clockwise (deg)")
     p.add_argument("--elevation-deg", type=float, nargs=2, metavar=("MIN", "MAX"),
                    help="elevations at the outer and inner rim (default -30 30)")
@@ -219,14 +271,29 @@ def _writable(path: Path, what: str) -> None:
 
 
 def run_check(calib: Path, frames: list[NDArray[np.uint8]], names: Sequence[str]) -> int:
+    """Per frame, the measures and a verdict on stdout; fails (one line on stderr) if any frame
+    lacks the evidence of rims at the calibration's circles or disagrees with them."""
     lens = load_calibration(calib)
+    failed: list[str] = []
     for i, frame in enumerate(frames):
         Unwarper(lens).check_frame(frame)
-        check = check_annulus(frame, lens.center_x_px, lens.center_y_px, lens.radius_inner_px,
-                              lens.radius_outer_px)
         where = names[i] if len(frames) == len(names) else f"frame {i}"
+        try:
+            check = check_annulus(frame, lens.center_x_px, lens.center_y_px,
+                                  lens.radius_inner_px, lens.radius_outer_px)
+        except AnnulusNotFound as e:
+            print(f"{where}: FAIL: {e}")
+            failed.append(f"{where}: {e}")
+            continue
         fields = " ".join(f"{k}={v:.3f}" for k, v in check.as_dict().items())
-        print(f"{where}: {fields}")
+        problems = check.problems()
+        print(f"{where}: {fields} {'FAIL: ' + '; '.join(problems) if problems else 'ok'}")
+        if problems:
+            failed.append(f"{where}: {'; '.join(problems)}")
+    if failed:
+        raise CalibrateError(f"{calib} does not match {len(failed)} of {len(frames)} frame(s): "
+                             f"{failed[0]}" + (" (see stdout for the others)" if len(failed) > 1
+                                               else ""))
     return ExitCode.OK
 
 
@@ -234,7 +301,7 @@ def run_calibrate(args: argparse.Namespace, frames: list[NDArray[np.uint8]]) -> 
     fit, outcomes = fit_annulus_frames(frames)
     h, w = frames[0].shape[:2]
     lens = lens_from_fit(fit, (w, h), flip=args.flip, yaw_offset_deg=args.yaw_offset_deg,
-                         elevation_deg=tuple(args.elevation_deg) if args.elevation_deg else None)
+                         elevation_deg=args.elevation_deg)
     try:
         save_calibration(lens, args.out, extra={
             "residuals": residuals_document(fit, outcomes),
@@ -258,6 +325,28 @@ def run_calibrate(args: argparse.Namespace, frames: list[NDArray[np.uint8]]) -> 
     return ExitCode.OK
 
 
+def run_known(args: argparse.Namespace, frames: list[NDArray[np.uint8]]) -> int:
+    (cx, cy), (r_in, r_out), (w, h) = known_geometry(args.center, args.radii, args.image_size)
+    if frames and frames[0].shape[:2] != (h, w):
+        fh, fw = frames[0].shape[:2]
+        raise CalibrateError(f"--image-size: {w} x {h}, but the frames are {fw} x {fh}")
+    if args.preview is not None and not frames:
+        raise CalibrateError("--preview needs a FRAME to draw the known geometry on")
+    lens = lens_from_geometry((cx, cy), (r_in, r_out), (w, h), flip=args.flip,
+                              yaw_offset_deg=args.yaw_offset_deg, elevation_deg=args.elevation_deg)
+    try:
+        save_calibration(lens, args.out, extra={"source": "known geometry (--center, --radii, "
+                                                          "--image-size)"})
+    except OSError as e:
+        raise CalibrateError(f"{args.out}: cannot write the calibration ({e.strerror or e})"
+                             ) from None
+    if args.preview is not None:
+        write_png(args.preview, make_preview(frames[0], lens))
+    print(f"known geometry: centre ({cx:g}, {cy:g}) px, radii {r_in:g} / {r_out:g} px, "
+          f"{w} x {h} -> {args.out}")
+    return ExitCode.OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -271,6 +360,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             _writable(args.preview, "preview")
         if args.check is not None and not args.check.is_file():
             raise CalibrateError(f"{args.check}: no such calibration file")
+        known = [args.center, args.radii, args.image_size]
+        if any(v is not None for v in known):
+            if None in known:
+                raise CalibrateError("a known geometry needs all of --center, --radii and "
+                                     "--image-size")
+            if args.check is not None or args.out is None:
+                raise CalibrateError("a known geometry is written with --out calib.yaml "
+                                     "(not with --check)")
+            return run_known(args, read_frames(args.frames, args.video_frames))
+        if not args.frames:
+            raise CalibrateError("give at least one FRAME (or a known geometry: --center, "
+                                 "--radii, --image-size)")
         frames = read_frames(args.frames, args.video_frames)
         if args.check is not None:
             return run_check(args.check, frames, args.frames)

@@ -9,7 +9,17 @@ from pathlib import Path
 import pytest
 
 DATA = Path(__file__).parent / "data"
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def _shared_dir() -> Path:
+    """../shared beside the checkout; a worktree under /work/wt/NAME finds /work/shared."""
+    for parent in Path(__file__).resolve().parents[1:]:
+        if (parent.parent / "shared").is_dir():
+            return parent.parent / "shared"
+    return Path(__file__).resolve().parents[1].parent / "shared"
+
+
+SHARED = _shared_dir()
 
 
 @pytest.fixture(scope="session")

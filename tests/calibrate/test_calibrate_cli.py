@@ -66,7 +66,8 @@ def test_calibrates_images_and_a_video_and_writes_a_preview(frames_dir: Path,
 
     check = calibrate("--check", out, frames_dir / "a.png")
     assert check.returncode == 0, check.stderr
-    fields = dict(kv.split("=") for kv in check.stdout.split(":", 1)[1].split())
+    assert check.stdout.rstrip().endswith(" ok"), check.stdout
+    fields = dict(kv.split("=") for kv in check.stdout.split(":", 1)[1].split() if "=" in kv)
     assert float(fields["center_offset_px"]) < 0.5
     assert float(fields["rms_outer_px"]) < 0.5
 
@@ -108,3 +109,62 @@ def test_unwritable_output(frames_dir: Path, tmp_path: Path) -> None:
 def test_usage_errors_are_one_line(tmp_path: Path) -> None:
     line = one_line_failure(calibrate("--out", tmp_path / "c.yaml"))
     assert "FRAME" in line
+
+
+# --- a known geometry (issue 19: the paper authors' full-disc frames have no rims to fit) -------
+
+
+def test_known_geometry_is_written_as_given_and_previewed(frames_dir: Path, tmp_path: Path
+                                                          ) -> None:
+    out, preview = tmp_path / "calib.yaml", tmp_path / "preview.png"
+    done = calibrate("--center", "318.6,244.2", "--radii", "100,200", "--image-size", "640,480",
+                     "--no-flip", "--yaw-offset", "7.5", "--out", out, "--preview", preview,
+                     frames_dir / "a.png")
+    assert done.returncode == 0, done.stderr
+    lens = load_calibration(out)
+    assert lens == LENS.with_changes(flip=False, yaw_offset_deg=7.5)
+    doc = yaml.safe_load(out.read_text())
+    assert "residuals" not in doc and "known geometry" in doc["source"]
+    image = cv2.imread(str(preview))
+    assert image is not None and image.shape == (900 + 201 + 28, 1800, 3)
+
+
+def test_known_geometry_needs_no_frame(tmp_path: Path) -> None:
+    out = tmp_path / "calib.yaml"
+    done = calibrate("--center", "511.5,511.5", "--radii", "200,400", "--image-size",
+                     "1024,1024", "--out", out)
+    assert done.returncode == 0, done.stderr
+    lens = load_calibration(out)
+    assert (lens.image_width_px, lens.center_x_px, lens.radius_outer_px) == (1024, 511.5, 400.0)
+    assert lens.flip is True and lens.yaw_offset_deg == 0.0
+
+
+@pytest.mark.parametrize(("center", "radii", "size", "flag", "words"), [
+    ("320,240", "200,100", "640,480", "--radii", "0 < RIN < ROUT"),
+    ("320,240", "0,100", "640,480", "--radii", "0 < RIN < ROUT"),
+    ("700,240", "50,100", "640,480", "--center", "outside the 640 x 480 image"),
+    ("320,-3", "50,100", "640,480", "--center", "outside"),
+    ("320,240", "100,300", "640,480", "--radii", "leaves the 640 x 480 image"),
+    ("320;240", "100,200", "640,480", "--center", "two numbers"),
+    ("320,240", "100,nan", "640,480", "--radii", "two numbers"),
+    ("320,240", "100,200", "640.5,480", "--image-size", "whole positive pixels"),
+])
+def test_known_geometry_refuses_bad_values_naming_the_flag(
+        tmp_path: Path, center: str, radii: str, size: str, flag: str, words: str) -> None:
+    out = tmp_path / "calib.yaml"
+    line = one_line_failure(calibrate(f"--center={center}", f"--radii={radii}",
+                                      f"--image-size={size}", "--out", out))
+    assert flag in line and words in line, line
+    assert not out.exists()
+
+
+def test_known_geometry_refuses_frames_of_another_size_and_partial_flags(
+        frames_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "calib.yaml"
+    line = one_line_failure(calibrate("--center", "511.5,511.5", "--radii", "200,400",
+                                      "--image-size", "1024,1024", "--out", out,
+                                      frames_dir / "a.png"))
+    assert "--image-size" in line and "640 x 480" in line
+    line = one_line_failure(calibrate("--center", "511.5,511.5", "--out", out))
+    assert "--radii" in line and "--image-size" in line
+    assert not out.exists()
