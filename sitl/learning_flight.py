@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from pathlib import Path
 from typing import Final
 
@@ -28,6 +27,7 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.learning_flight import FlightError, FlightMeta, FlightPose, FlightWriter
+from homing.deploy.formats.progress import Progress
 from homing.sitl.patterns import grid_offsets, spiral_offsets
 from homing.sitl.render import DEFAULT_HEIGHT_M, CameraPose, Renderer, default_lens
 from homing.sitl.world import KINDS, World, WorldError, build_world
@@ -124,21 +124,17 @@ def fly(world: World, out: Path, offsets_ne: NDArray[np.float64], *, size_px: in
         origin_enu_m=(float(origin_enu[0]), float(origin_enu[1])), world=world.to_dict(),
     )
     renderer = Renderer(world, lens)
-    t0 = time.perf_counter()
-    with FlightWriter(out, meta) as writer:
-        for i, ((east, north), yaw_rad, t_s) in enumerate(
-                zip(positions_enu, yaws, times, strict=True)):
+    with FlightWriter(out, meta) as writer, \
+            Progress(len(positions_enu), "learning flight", unit="frames",
+                     enabled=progress) as bar:
+        for (east, north), yaw_rad, t_s in zip(positions_enu, yaws, times, strict=True):
             pose = CameraPose(float(east), float(north), float(yaw_rad), height_m)
             frame = renderer.raw(pose)
             ned = cv.ned_from_enu(np.array([east, north]) - origin_enu)
             down = -(renderer.camera_height_m(pose) - ground0)
             writer.append(frame, FlightPose(float(t_s), float(ned[0]), float(ned[1]), down,
                                             float(yaw_rad), SOURCE))
-            if progress:
-                print(f"\rlearning flight: {i + 1}/{len(positions_enu)} frames "
-                      f"({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+            bar.update()
     return len(positions_enu)
 
 

@@ -5,7 +5,6 @@ the prediction turn with the array?)."""
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.deploy.conventions import wrap_angle
+from homing.deploy.formats.progress import Progress
 from homing.train.eval_views import cached_batches
 from homing.train.evaluate import (
     EvaluationError,
@@ -97,8 +97,8 @@ def grid_predictions(model: BearingNet,
     keep = [int(np.argmin(np.hypot(*(positions - np.asarray(nest_ned_m) - o).T)))
             for o in keep_offsets]
     kept: dict[int, NDArray[np.uint8]] = {}
-    bar = _progress(len(positions), f"views {label}", progress)
-    update = bar.update if bar else None
+    bar = Progress(len(positions), f"views {label}", unit="views", enabled=progress)
+    update = bar.update
     t0 = time.perf_counter()
     if view_cache is not None and cache_key is not None:
         path = view_cache / f"views-{cache_key(positions)}.npy"
@@ -110,23 +110,13 @@ def grid_predictions(model: BearingNet,
     else:
         out_k1, out = predict_gaze_batches(model, batches, gazes)
     timings.add(f"{label}_views_and_infer_s", t0)
-    if bar:
-        bar.close()
+    bar.close()
     preds = Predictions(positions, np.zeros(len(positions)), out, nest_ned_m)
     preds_k1 = Predictions(positions, np.zeros(len(positions)), out_k1, nest_ned_m)
     t0 = time.perf_counter()
     conv = grid_convergence(grid, preds, mask)
     timings.add(f"{label}_streams_s", t0)
     return GridResult(grid, mask, preds, preds_k1, conv, kept)
-
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="view", file=sys.stderr, leave=False)
 
 
 

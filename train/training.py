@@ -35,11 +35,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
-from tqdm import tqdm
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.calib import calibration_hash, save_calibration
 from homing.deploy.formats.learning_flight import read_flight
+from homing.deploy.formats.progress import Progress
 from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.train.model import FEATURE_SHAPE, BearingNet
 
@@ -420,8 +420,7 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
     dataset = PanoramaDataset.from_flight(flight, label_noise_deg=label_noise_deg,
                                           exclude_radius_m=exclude_radius_m, seed=seed)
     total = config.total_samples(len(dataset))
-    with tqdm(total=total, unit="sample", disable=not progress, mininterval=0.5,
-              desc="homing-train", dynamic_ncols=True) as bar:
+    with Progress(total, "homing-train", unit="samples", enabled=progress) as bar:
         result = train(dataset, config, progress=bar.update)
     with torch_settings(threads):
         outputs = predict_samples(result.model, dataset)

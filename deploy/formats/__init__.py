@@ -6,6 +6,8 @@
     truth             truth.jsonl: the simulator's true pose (homing-sitl run -> mission tools)
     config            the TOML configuration files of the command-line programs
     jsonl             the one JSON-lines reader and appender the JSONL formats share
+    cli, progress     the command-line layer of every console script (subcommands, exit
+                      codes, usage errors; the progress bar), here so that sitl may use it
 
 sitl imports these (and deploy's conventions and lens), nothing else of deploy, so a format
 module imports only the standard library, numpy, yaml and homing.deploy.conventions / .lens
