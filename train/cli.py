@@ -1,14 +1,18 @@
 """Console scripts of `homing.train`: `homing-train` (train_main) and `homing-eval` (eval_main),
 each only its command table (homing.deploy.formats.cli); the commands are train_cli.py,
-eval_cli.py (homing-eval without a subcommand), eval_table.py, flight_report.py and
-reproduce.py."""
+import_cli.py (homing-train import), eval_cli.py (homing-eval without a subcommand),
+eval_table.py, flight_report.py and reproduce.py."""
 
 from __future__ import annotations
 
 from homing.deploy.formats.cli import Command, CommandTable, dispatch
 
-TRAIN = CommandTable("homing-train", "Train the paper's BearingNet on a learning flight.",
-                     default=Command("homing.train.train_cli", "train a run"))
+TRAIN = CommandTable(
+    "homing-train", "Train the paper's BearingNet on a learning flight.",
+    {"import": Command("homing.train.import_cli",
+                       "outside data (images + positions CSV) -> a learning-flight folder")},
+    default=Command("homing.train.train_cli", "train a run"),
+)
 
 EVAL = CommandTable(
     "homing-eval", "Evaluate a trained run as in the paper.",

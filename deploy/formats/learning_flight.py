@@ -314,18 +314,23 @@ def _read_meta(folder: Path) -> FlightMeta:
     return meta_from_doc(doc, str(path), folder)
 
 
+def finite_number(text: str, name: str, where: str,
+                  error: type[ValueError] = FlightError) -> float:
+    """A CSV field as a finite float; `error` names `where` (file and line) and the field."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise error(f"{where}: {name} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise error(f"{where}: {name} {text!r} is not finite")
+    return value
+
+
 def _parse_row(fields: list[str], where: str) -> tuple[str, FlightPose]:
     if len(fields) != len(COLUMNS):
         raise FlightError(f"{where}: expected {len(COLUMNS)} fields, got {len(fields)}")
-    values = {}
-    for name, text in zip(_NUMERIC, fields[1:6], strict=True):
-        try:
-            v = float(text)
-        except ValueError:
-            raise FlightError(f"{where}: {name} {text!r} is not a number") from None
-        if not math.isfinite(v):
-            raise FlightError(f"{where}: {name} {text!r} is not finite")
-        values[name] = v
+    values = {name: finite_number(text, name, where)
+              for name, text in zip(_NUMERIC, fields[1:6], strict=True)}
     frame, source = fields[0], fields[6]
     if not frame or Path(frame).is_absolute() or ".." in Path(frame).parts:
         raise FlightError(f"{where}: frame {frame!r} must be a path inside the flight folder")
