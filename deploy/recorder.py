@@ -10,60 +10,26 @@ The recorder only listens: it sends no command to the vehicle.
 from __future__ import annotations
 
 import argparse
-import bisect
-import math
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from homing.deploy.camera import CameraError, EndOfSource, StaleFrameError
-from homing.deploy.conventions import wrap_angle
 from homing.deploy.formats.calib import CalibrationError, load_calibration
 from homing.deploy.formats.cli import ExitCode, UsageError, stop_on_signals
 from homing.deploy.formats.learning_flight import FlightError, FlightMeta, FlightPose, FlightWriter
 from homing.deploy.options import add_source_arguments, link_config, parse_pair
+from homing.deploy.pose_series import Sample, far_enough, interpolate
 from homing.deploy.session import camera_for, connect
 
 PROG = "homing-onboard record"
 DESCRIPTION = "Record a learning flight (frames + poses) in the folder format homing-train reads."
 
 POSE_SOURCE = "ekf"   # LOCAL_POSITION_NED + ATTITUDE, interpolated to the capture time
-
-
-@dataclass(frozen=True)
-class Sample:
-    t_s: float
-    value: tuple[float, ...]
-
-
-def interpolate(samples: Sequence[Sample], t_s: float, max_gap_s: float,
-                angle_index: int | None = None) -> tuple[float, ...] | None:
-    """Linear interpolation of a sample series (sorted by time) at `t_s`; None unless `t_s`
-    is bracketed by samples at most `max_gap_s` apart (or hits one within 1 ms). Component
-    `angle_index` is an angle: interpolated along the shorter arc and wrapped."""
-    times = [s.t_s for s in samples]
-    i = bisect.bisect_left(times, t_s)
-    for j in (i - 1, i):
-        if 0 <= j < len(samples) and abs(times[j] - t_s) <= 1e-3:
-            return samples[j].value
-    if i == 0 or i == len(samples):
-        return None
-    a, b = samples[i - 1], samples[i]
-    if b.t_s - a.t_s > max_gap_s:
-        return None
-    w = (t_s - a.t_s) / (b.t_s - a.t_s)
-    out = []
-    for k, (va, vb) in enumerate(zip(a.value, b.value, strict=True)):
-        if k == angle_index:
-            out.append(float(wrap_angle(va + w * float(wrap_angle(vb - va)))))
-        else:
-            out.append(va + w * (vb - va))
-    return tuple(out)
 
 
 class PoseHistory:
@@ -128,14 +94,6 @@ class PoseHistory:
             if pose is not None or clock() >= deadline:
                 return pose
             time.sleep(self.poll_s)
-
-
-def far_enough(pose: FlightPose, last: FlightPose | None, min_spacing_m: float) -> bool:
-    """Keep a frame only `min_spacing_m` (3-D) from the last kept one (0: keep all)."""
-    if last is None or min_spacing_m <= 0:
-        return True
-    return math.dist((pose.north_m, pose.east_m, pose.down_m),
-                     (last.north_m, last.east_m, last.down_m)) >= min_spacing_m
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

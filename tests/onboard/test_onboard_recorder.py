@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import pytest
 
 from homing.deploy.formats.learning_flight import FlightPose
-from homing.deploy.recorder import PoseHistory, Sample, far_enough, interpolate
+from homing.deploy.pose_series import Sample, far_enough, interpolate
+from homing.deploy.recorder import PoseHistory
 
 
 def test_interpolation_is_linear_between_bracketing_samples() -> None:
