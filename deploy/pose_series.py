@@ -13,6 +13,9 @@ from dataclasses import dataclass
 from homing.deploy.conventions import wrap_angle
 from homing.deploy.formats.learning_flight import FlightPose
 
+# A frame between two telemetry samples further apart than this gets no pose: the autopilot's
+# messages come at about 20 Hz, so a longer gap is a dropout, not motion to interpolate over.
+MAX_GAP_S = 0.25
 
 @dataclass(frozen=True)
 class Sample:

@@ -23,7 +23,7 @@ from homing.deploy.formats.calib import CalibrationError, load_calibration
 from homing.deploy.formats.cli import ExitCode, UsageError, stop_on_signals
 from homing.deploy.formats.learning_flight import FlightError, FlightMeta, FlightPose, FlightWriter
 from homing.deploy.options import add_source_arguments, link_config, parse_pair
-from homing.deploy.pose_series import Sample, far_enough, interpolate
+from homing.deploy.pose_series import MAX_GAP_S, Sample, far_enough, interpolate
 from homing.deploy.session import camera_for, connect
 
 PROG = "homing-onboard record"
@@ -38,7 +38,7 @@ class PoseHistory:
     telemetry snapshot faster than the messages come."""
 
     def __init__(self, vehicle: Any, keep_s: float = 10.0, poll_s: float = 0.005,
-                 max_gap_s: float = 0.25) -> None:
+                 max_gap_s: float = MAX_GAP_S) -> None:
         self.vehicle = vehicle
         self.keep_s = keep_s
         self.poll_s = poll_s

@@ -1,0 +1,205 @@
+"""`homing-train import --video v.mp4 --log flight.tlog --sync-offset S`: a synthetic tlog
+(written with pymavlink: LOCAL_POSITION_NED at 20 Hz, ATTITUDE at 25 Hz, on the boot clock) and
+a synthetic video (cv2.VideoWriter, 10 fps, each frame's index drawn into it as 8 binary
+blocks) of a known trajectory. Every kept frame must carry the truth at its own time (index /
+10 + S), frames outside the log must be counted out, and --every-m must space the kept ones."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from homing.deploy.formats.calib import save_calibration
+from homing.deploy.formats.learning_flight import read_flight
+from homing.deploy.lens import LensModel
+from homing.train.cli import train_main
+from homing.train.import_log import (
+    ATTITUDE,
+    POSITION,
+    SOURCE,
+    FlightImportError,
+    LogMessage,
+    frame_time_s,
+    pose_log,
+)
+
+LENS = LensModel(160, 120, 79.5, 59.5, 20.0, 55.0)
+FPS = 10.0
+FRAMES = 120            # 12 s of video
+SYNC_S = 99.0           # the video starts at boot time 99.0 s
+LOG_START_S, LOG_END_S = 100.0, 110.0   # positions; attitude runs 99.5 .. 110.5 s
+
+
+def truth(t_s: float) -> tuple[float, float, float, float]:
+    """(north, east, down, yaw) at boot time t_s; the yaw turns 40 deg/s through +-180."""
+    u = t_s - LOG_START_S
+    yaw = math.remainder(math.radians(40.0 * u) + 2.5, 2 * math.pi)
+    return 0.5 * u, math.sin(0.3 * u), -2.0 - 0.01 * u, yaw
+
+
+def tlog_bytes() -> bytes:
+    mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    records = []
+    for k in range(201):                       # 100.00 .. 110.00 s at 20 Hz
+        t = LOG_START_S + 0.05 * k
+        n, e, d, _ = truth(t)
+        records.append((t, mav2.MAVLink_local_position_ned_message(
+            round(t * 1000), n, e, d, 0.5, 0.0, 0.0)))
+    for k in range(276):                       # 99.50 .. 110.50 s at 25 Hz
+        t = 99.5 + 0.04 * k
+        records.append((t, mav2.MAVLink_attitude_message(round(t * 1000), 0.0, 0.0, truth(t)[3],
+                                                         0.0, 0.0, 0.0)))
+    records.append((100.5, mav2.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)))  # not ours
+    records.sort(key=lambda r: r[0])
+    # tlog: a big-endian uint64 of Unix microseconds (the receiving GCS's clock), then the frame
+    return b"".join(struct.pack(">Q", int((1.7e9 + t) * 1e6)) + bytes(m.pack(mav))
+                    for t, m in records)
+
+
+def draw_index(i: int) -> np.ndarray:
+    frame = np.full((LENS.image_height_px, LENS.image_width_px, 3), 90, np.uint8)
+    for bit in range(8):
+        if i >> bit & 1:
+            frame[10:50, 20 * bit:20 * bit + 20] = 250
+    return frame
+
+
+def read_index(frame: np.ndarray) -> int:
+    gray = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    return sum(1 << bit for bit in range(8) if gray[20:40, 20 * bit + 5:20 * bit + 15].mean()
+               > 170)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("rec")
+    (root / "flight.tlog").write_bytes(tlog_bytes())
+    writer = cv2.VideoWriter(str(root / "v.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                             (LENS.image_width_px, LENS.image_height_px))
+    assert writer.isOpened()
+    for i in range(FRAMES):
+        writer.write(draw_index(i))
+    writer.release()
+    save_calibration(LENS, root / "calib.yaml")
+    return root / "v.mp4", root / "flight.tlog", root / "calib.yaml"
+
+
+def run_import(recording: tuple[Path, Path, Path], out: Path, *extra: str) -> int:
+    video, tlog, calib = recording
+    return train_main(["import", "--video", str(video), "--log", str(tlog), "--calib",
+                       str(calib), "--out", str(out), "--quiet", *extra])
+
+
+def test_every_kept_frame_carries_the_truth_at_its_time(
+        recording: tuple[Path, Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "flight"
+    assert run_import(recording, out, "--sync-offset", str(SYNC_S), "--every-m", "0") == 0
+    report = json.loads(capsys.readouterr().out)
+    # Video frames 10..110 (boot time 100.0 .. 110.0 s) lie within the log's positions.
+    assert report == {"out": str(out), "frames": 101, "video_frames": FRAMES,
+                      "without_pose": FRAMES - 101, "too_close": 0, "video_span_s": [0.0, 11.9]}
+    flight = read_flight(out)
+    assert len(flight) == 101 and flight.meta.lens == LENS
+    assert flight.meta.nest_ned_m == pytest.approx(truth(LOG_START_S)[:2], abs=1e-6)
+    worst_m, worst_yaw = 0.0, 0.0
+    for i, pose in enumerate(flight.poses):
+        index = read_index(flight.frame(i))
+        assert index == i + 10
+        t = index / FPS + SYNC_S
+        assert pose.t_s == pytest.approx(t, abs=1e-6) and pose.source == SOURCE
+        n, e, d, yaw = truth(t)
+        worst_m = max(worst_m, math.dist((pose.north_m, pose.east_m, pose.down_m), (n, e, d)))
+        worst_yaw = max(worst_yaw, abs(math.remainder(pose.yaw_rad - yaw, 2 * math.pi)))
+    assert worst_m < 1e-3                 # linear interpolation of a 20 Hz log: sub-mm
+    assert worst_yaw < math.radians(0.01)  # along the shorter arc through +-180
+    assert flight.frame(0).ndim == 2       # gray by default
+
+
+def test_every_m_spaces_the_kept_frames(recording: tuple[Path, Path, Path], tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "flight"
+    assert run_import(recording, out, "--sync-offset", str(SYNC_S), "--every-m", "0.12",
+                      "--nest", "1,2") == 0
+    report = json.loads(capsys.readouterr().out)
+    flight = read_flight(out)
+    assert flight.meta.nest_ned_m == (1.0, 2.0)
+    steps = np.linalg.norm(np.diff([[p.north_m, p.east_m, p.down_m] for p in flight.poses],
+                                   axis=0), axis=1)
+    assert steps.min() >= 0.12
+    # Frames 0.1 s apart move 0.05-0.06 m: every third is kept, the others are too close.
+    assert steps.max() < 0.12 + 0.06
+    assert report["frames"] == len(flight) and report["frames"] + report["too_close"] == 101
+
+
+def test_a_wrong_sync_offset_is_refused_with_both_spans(
+        recording: tuple[Path, Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "flight"
+    assert run_import(recording, out, "--sync-offset", "500") == 2
+    line = capsys.readouterr().err.strip()
+    assert "no frame of" in line and "500.00..511.90 s" in line and "100.00..110.00 s" in line
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_frames_of_another_size_and_missing_options(
+        recording: tuple[Path, Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    video, tlog, _ = recording
+    other = tmp_path / "other.yaml"
+    save_calibration(LENS.with_changes(image_width_px=200, center_x_px=99.5), other)
+    assert run_import((video, tlog, other), tmp_path / "f", "--sync-offset", "99") == 2
+    assert "v.mp4 frame 0 is 160 x 120 px but the calibration is for 200 x 120" in \
+        capsys.readouterr().err
+    assert run_import(recording, tmp_path / "f") == 2
+    assert "--sync-offset S is required" in capsys.readouterr().err
+    assert train_main(["import", "--video", str(video), "--calib", str(other), "--out",
+                       str(tmp_path / "f")]) == 2
+    assert "--log missing" in capsys.readouterr().err
+    assert train_main(["import", "--video", str(video), "--log", str(tlog), "--images",
+                       str(tmp_path), "--calib", str(other), "--out", str(tmp_path / "f")]) == 2
+    assert "give one source" in capsys.readouterr().err
+    bin_log = tmp_path / "flight.bin"
+    bin_log.write_bytes(b"\0" * 16)
+    assert train_main(["import", "--video", str(video), "--log", str(bin_log), "--sync-offset",
+                       "0", "--calib", str(other), "--out", str(tmp_path / "f")]) == 2
+    assert "DataFlash .bin log is not supported yet" in capsys.readouterr().err
+    assert not (tmp_path / "f").exists()
+
+
+# --- the log parser (pure) ------------------------------------------------------------------
+
+
+def test_pose_log_drops_repeats_and_refuses_a_reboot_or_missing_series() -> None:
+    msgs = [LogMessage(POSITION, 1.0, (0.0, 0.0, 0.0)), LogMessage(ATTITUDE, 1.0, (0.1,)),
+            LogMessage(POSITION, 1.0, (9.0, 9.0, 9.0)),            # the same time again
+            LogMessage(POSITION, 1.1, (1.0, 0.0, 0.0)), LogMessage(ATTITUDE, 1.1, (0.2,)),
+            LogMessage(POSITION, 0.5, (5.0, 0.0, 0.0)),            # late, within a second
+            LogMessage(ATTITUDE, 1.2, (math.nan,))]
+    log = pose_log(msgs, "x.tlog")
+    assert [s.t_s for s in log.positions] == [1.0, 1.1] and log.dropped == 3
+    pose = log.pose_at(1.05)
+    assert pose is not None and (pose.north_m, pose.yaw_rad) == pytest.approx((0.5, 0.15))
+    assert log.pose_at(1.2) is None and log.pose_at(0.9) is None
+    with pytest.raises(FlightImportError, match=r"x.tlog: message 6 \(LOCAL_POSITION_NED\): the "
+                                                r"autopilot's clock goes back from 1.100 s to "
+                                                r"0.050 s"):
+        pose_log(msgs[:5] + [LogMessage(POSITION, 0.05, (0.0, 0.0, 0.0))], "x.tlog")
+    with pytest.raises(FlightImportError, match=r"x.tlog: 0 ATTITUDE message\(s\)"):
+        pose_log([m for m in msgs if m.kind == POSITION], "x.tlog")
+
+
+def test_frame_times_come_from_the_container_else_the_frame_rate() -> None:
+    path = Path("v.mp4")
+    assert frame_time_s(0.0, 0, 30.0, path) == 0.0
+    assert frame_time_s(1234.5, 7, 30.0, path) == pytest.approx(1.2345)
+    assert frame_time_s(0.0, 3, 30.0, path) == pytest.approx(0.1)
+    with pytest.raises(FlightImportError, match="neither frame times nor a frame rate"):
+        frame_time_s(0.0, 3, 0.0, path)
