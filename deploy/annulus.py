@@ -587,9 +587,10 @@ def _pool(rims: Sequence[RimPoints]) -> RimPoints:
 # within tolerance of any circle on 45-49% of the spokes (measured on rim-less full-disc SITL
 # renders and on uniform noise), above MIN_INLIER_FRACTION. A rim is an edge that goes all the
 # way round *and* separates the textured band from a smooth ring, so both are measured.
-# Measured (tests/calibrate/test_check_evidence.py): the real Kogeto frame's rims 1.97 (inner)
-# and 3.8 (outer), SITL donuts 4-42; full-disc renders and the real frame checked at circles
-# inside its band at most 1.69 for one rim, 1.56 for the geometric mean of both.
+# Measured (tests/calibrate/rim_contrast_table.py, docs/calibrate.md): the real Kogeto frame's
+# rims 1.97 (inner) and 3.80 (outer), SITL donuts 4.0-42; SITL full-disc renders and the real
+# frame checked at circles inside its band at most 1.69 for one rim (never both above 1.5),
+# 1.56 for the geometric mean of both.
 MIN_RIM_CONTRAST = 1.5       # each rim
 MIN_ANNULUS_CONTRAST = 2.0   # geometric mean of both rims
 RIM_EDGE_WINDOW = 0.02       # the rim's edge is looked for within +-2% of its radius (>= 2 px)
@@ -641,8 +642,8 @@ def rim_evidence(p: _Profiles, radius_inner_px: float, radius_outer_px: float
             b = radius * (1 + side * (RIM_TEXTURE_GUARD + RIM_TEXTURE_SPAN))
             return _median_between(p.radii_px, p.texture, min(a, b), max(a, b))
 
-        inside, outside = texture(band_side), texture(-band_side)
-        tex = 1.0 if inside is None or outside is None else _ratio(inside, outside)
+        band, other = texture(band_side), texture(-band_side)
+        tex = 1.0 if band is None or other is None else _ratio(band, other)
         found.append(RimEvidence(_ratio(edge, base), tex))
     return found[0], found[1]
 

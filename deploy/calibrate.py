@@ -119,24 +119,23 @@ def lens_from_fit(fit: AnnulusFit, image_size: tuple[int, int], *, flip: bool,
                               yaw_offset_deg=yaw_offset_deg, elevation_deg=elevation_deg)
 
 
-def _numbers(text: str, flag: str, count: int) -> tuple[float, ...]:
-    parts = text.split(",")
+def _pair(text: str, flag: str, form: str) -> tuple[float, float]:
+    """'A,B' -> two finite numbers; errors name the flag and the form (e.g. CX,CY)."""
     try:
-        values = tuple(float(p) for p in parts)
-    except ValueError:
-        values = ()
-    if len(values) != count or not all(math.isfinite(v) for v in values):
-        names = {2: "two numbers A,B"}[count]
-        raise CalibrateError(f"{flag}: expected {names}, got {text!r}")
-    return values
+        a, b = (float(p) for p in text.split(","))
+    except ValueError:  # not numbers, or not two of them
+        a = b = math.nan
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise CalibrateError(f"{flag}: expected two numbers {form}, got {text!r}")
+    return a, b
 
 
 def known_geometry(center: str, radii: str, image_size: str) -> tuple[
         tuple[float, float], tuple[float, float], tuple[int, int]]:
     """--center CX,CY --radii RIN,ROUT --image-size W,H -> checked values; errors name the flag."""
-    cx, cy = _numbers(center, "--center", 2)
-    r_in, r_out = _numbers(radii, "--radii", 2)
-    w_f, h_f = _numbers(image_size, "--image-size", 2)
+    cx, cy = _pair(center, "--center", "CX,CY")
+    r_in, r_out = _pair(radii, "--radii", "RIN,ROUT")
+    w_f, h_f = _pair(image_size, "--image-size", "W,H")
     if w_f != int(w_f) or h_f != int(h_f) or w_f < 1 or h_f < 1:
         raise CalibrateError(f"--image-size: expected whole positive pixels W,H, got "
                              f"{image_size!r}")

@@ -71,8 +71,9 @@ def source_of(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     from homing.deploy.formats.calib import CalibrationError, load_calibration
     from homing.deploy.formats.learning_flight import FlightError
+    from homing.deploy.options import parse_pair
     from homing.train.import_log import import_video
-    from homing.train.importer import FlightImportError, import_images, parse_pair
+    from homing.train.importer import FlightImportError, import_images
 
     source = source_of(args)
     if source == "images" and args.nest is None:
@@ -82,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--sync-offset S is required with --video (automatic alignment is not "
                          "implemented yet): the autopilot's boot time in seconds at the video's "
                          "first frame")
+    nest = None if args.nest is None else parse_pair(args.nest, "--nest")
     try:
-        nest = None if args.nest is None else parse_pair(args.nest, "--nest")
         lens = load_calibration(args.calib)
         if source == "images":
             assert nest is not None

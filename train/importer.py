@@ -22,7 +22,6 @@ writing goes through homing.deploy.formats.learning_flight's FlightWriter.
 from __future__ import annotations
 
 import csv
-import math
 import os
 import shutil
 from collections.abc import Callable, Iterator, Sequence
@@ -141,18 +140,6 @@ def parse_positions(text: str, name: str) -> list[PositionRow]:
     if not rows:
         raise FlightImportError(f"{name}: no rows after the header")
     return rows
-
-
-def parse_pair(text: str, flag: str) -> tuple[float, float]:
-    """'N,E' -> (N, E); errors name the flag."""
-    parts = text.split(",")
-    try:
-        pair = tuple(float(p) for p in parts)
-    except ValueError:
-        pair = ()
-    if len(pair) != 2 or not all(math.isfinite(v) for v in pair):
-        raise FlightImportError(f"{flag}: expected two numbers N,E, got {text!r}")
-    return pair[0], pair[1]
 
 
 # --- images ---------------------------------------------------------------------------------
