@@ -41,7 +41,8 @@ def tool_argv(name: str) -> list[str]:
 
 
 def _pump(stream: BinaryIO, log: TextIO, echo: TextIO | None) -> None:
-    # Chunks, not lines: progress bars redraw with carriage returns.
+    # Chunks, not lines: a partial line shows at once. (A child writes its progress as whole
+    # lines here: its stderr is this pipe, not a terminal; homing.deploy.formats.progress.)
     while chunk := stream.read1(4096):
         text = chunk.decode(errors="replace")
         log.write(text)
