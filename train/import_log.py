@@ -214,6 +214,8 @@ def import_video(video: Path, log_path: Path, lens: LensModel, out: Path, *,
         raise FlightImportError(f"--every-m must be >= 0, got {every_m}")
     if not math.isfinite(sync_offset_s):
         raise FlightImportError(f"--sync-offset must be a finite number, got {sync_offset_s}")
+    if not video.is_file():  # before reading a long log
+        raise FlightImportError(f"{video}: no such video file (--video)")
     log = read_log(log_path)
     nest = nest_ned_m if nest_ned_m is not None else default_nest(log, sync_offset_s)
     meta = FlightMeta(lens=lens, nest_ned_m=nest,
