@@ -171,6 +171,9 @@ def test_frames_of_another_size_and_missing_options(
     assert train_main(["import", "--video", str(video), "--log", str(bin_log), "--sync-offset",
                        "0", "--calib", str(other), "--out", str(tmp_path / "f")]) == 2
     assert "DataFlash .bin log is not supported yet" in capsys.readouterr().err
+    assert run_import((tmp_path / "none.mp4", tlog, other), tmp_path / "f", "--sync-offset",
+                      "99") == 2
+    assert "none.mp4: no such video file (--video)" in capsys.readouterr().err
     assert not (tmp_path / "f").exists()
 
 
