@@ -52,6 +52,7 @@ from homing.firmware_bridge.safety import (
     hold_target,
     link_refusal,
     setpoint_refusal,
+    stream_setpoint,
     target_from_step,
 )
 from homing.firmware_bridge.streams import REQUEST_DATA_STREAM, request_streams
@@ -302,14 +303,28 @@ class MavlinkLink:
         return self._arm_disarm(False)
 
     def takeoff(self, alt_m: float) -> CommandResult:
-        """MAV_CMD_NAV_TAKEOFF to `alt_m` above the current position (ArduPilot: in GUIDED and
-        armed, as ArduCopter requires). Returns the ack; follow with wait_settled."""
+        """Take off to `alt_m` above the current position. Returns the ack; follow with
+        wait_settled.
+
+        ArduPilot: MAV_CMD_NAV_TAKEOFF, in GUIDED and armed, as ArduCopter requires. PX4 engaged
+        in OFFBOARD (homing-onboard --takeoff's order: OFFBOARD, arm, takeoff): a position
+        setpoint `alt_m` above the estimate, streamed like any other, so the vehicle never
+        leaves OFFBOARD (`_offboard_takeoff`). PX4 otherwise (MAVSDK's order, from Hold):
+        NAV_TAKEOFF, which PX4 flies in AUTO.TAKEOFF and ends in Hold; the bridge is not
+        engaged then, so neither mode change is an override."""
         if not (math.isfinite(alt_m) and 0 < alt_m <= 100):
             raise ValueError(f"takeoff alt_m must be in (0, 100], got {alt_m!r}")
         flavour = self._require_flavour()
         t = self.telemetry()
         if not t.armed:
             self._refuse("takeoff", SafetyRefusal("vehicle is disarmed", "disarmed"))
+        if flavour.streams_setpoints:
+            with self._state_lock:
+                if self._override:
+                    self._refuse("takeoff", latched_refusal(flavour.guided_mode))
+                in_offboard = self._engaged and t.mode == flavour.guided_mode
+            if in_offboard:
+                return self._offboard_takeoff(float(alt_m))
         altitude = float(alt_m)
         if flavour.name == "px4":
             cache = self._require_cache()
@@ -509,6 +524,45 @@ class MavlinkLink:
         log.warning("refused %s: %s [%s]", what, refusal.reason, refusal.code)
         raise refusal
 
+    def _offboard_takeoff(self, alt_m: float) -> CommandResult:
+        """PX4, engaged in OFFBOARD and armed: take off with a position setpoint `alt_m` above
+        the current estimate (same north, east and yaw).
+
+        Why not NAV_TAKEOFF: PX4 flies it as a mode change to AUTO.TAKEOFF (Commander.cpp
+        VEHICLE_CMD_NAV_TAKEOFF), and when the takeoff is done Commander changes the mode again,
+        to Hold (AUTO.LOITER; COM_TAKEOFF_ACT 0, "Transition main state to loiter or
+        auto-mission after takeoff is completed"). On the link that second change looks exactly
+        like a pilot switching to Hold, so a bridge that counted it as its own could not honour
+        a pilot's Hold during the climb, and it would have to switch back to OFFBOARD by itself.
+        In OFFBOARD, armed on the ground, a position setpoint above the vehicle is a takeoff
+        (mc_pos_control MulticopterPositionControl.cpp: want_takeoff when the offboard
+        setpoint's z is above the estimate; PX4's MAVROS offboard example takes off this way),
+        and the mode stays OFFBOARD, so every mode change during the climb is the pilot's.
+
+        The mode, armed, link and position rules apply; step length and geofence do not (no
+        session yet: the fence is centred where homing begins, after the climb). Refused while a
+        session is active."""
+        flavour = self._require_flavour()
+        with self._state_lock:
+            t = self.telemetry()
+            refusal = link_refusal(t, flavour.guided_mode, self.limits)
+            if refusal is None and self._session is not None:
+                refusal = SafetyRefusal("a homing session is active; take off before it "
+                                        "begins", "session_active")
+            if refusal is not None:
+                self._refuse("takeoff", refusal)
+            try:
+                here = hold_target(t)
+            except SafetyRefusal as no_pose:
+                self._refuse("takeoff", no_pose)
+            target = PositionTarget(here.north_m, here.east_m, here.down_m - alt_m,
+                                    here.yaw_rad)
+            self._stream_target = target
+        self._send_setpoint(target)
+        log.info("takeoff in OFFBOARD: setpoint D %.2f (%.2f m above the estimate)",
+                 target.down_m, alt_m)
+        return CommandResult(True, "ACCEPTED", f"OFFBOARD setpoint {alt_m:g} m above")
+
     def _prime_setpoint_stream(self) -> None:
         """PX4: stream a hold setpoint for a second before asking for OFFBOARD."""
         t = self.telemetry()
@@ -521,7 +575,8 @@ class MavlinkLink:
         time.sleep(OFFBOARD_PRIME_S)
 
     def _stream_tick(self) -> None:
-        """PX4: resend the last setpoint while flying in OFFBOARD (or priming for it)."""
+        """PX4: resend the last setpoint while engaged in OFFBOARD (or priming for it); while
+        engaged and disarmed, a hold at the current estimate (safety.stream_setpoint)."""
         flavour = self.flavour
         if flavour is None or not flavour.streams_setpoints:
             return
@@ -530,13 +585,13 @@ class MavlinkLink:
             if target is None or (not priming and not self._engaged) or self._override:
                 return
             t = self.telemetry()
-            mode = t.mode if priming else flavour.guided_mode
-            refusal = link_refusal(t, mode, self.limits, require_armed=not priming)
-            if refusal is not None:
-                log.warning("setpoint stream stopped: %s [%s]", refusal.reason, refusal.code)
+            sent = stream_setpoint(t, target, flavour.guided_mode, self.limits, priming)
+            if isinstance(sent, SafetyRefusal):
+                log.warning("setpoint stream stopped: %s [%s]", sent.reason, sent.code)
                 self._stream_target = None
                 return
-        self._send_setpoint(target)
+            self._stream_target = sent
+        self._send_setpoint(sent)
 
     # ------------------------------------------------------------------ commands
 

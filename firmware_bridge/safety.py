@@ -91,3 +91,32 @@ def hold_target(t: Telemetry) -> PositionTarget:
         raise SafetyRefusal("no position or yaw estimate to hold at", "no_position")
     assert t.north_m is not None and t.east_m is not None and t.down_m is not None
     return PositionTarget(t.north_m, t.east_m, t.down_m, t.yaw_rad)
+
+
+def stream_setpoint(t: Telemetry, last: PositionTarget, guided_mode: str,
+                    limits: SafetyLimits, priming: bool) -> PositionTarget | SafetyRefusal:
+    """PX4's OFFBOARD stream, one tick: the setpoint to resend, or why the stream stops.
+
+    PX4 needs the stream (its offboard "proof of life") before it accepts OFFBOARD, before it
+    arms in OFFBOARD and all the while in OFFBOARD: offboardCheck.cpp counts the signal lost
+    once the last setpoint is older than COM_OF_LOSS_T (1 s), and PX4's docs
+    (flight_modes/offboard.md) say the stream must be active "before arming in offboard mode
+    or switching to offboard mode when flying". So:
+
+    - priming (before our own OFFBOARD request): the hold target, in the current mode, armed
+      or not;
+    - engaged in OFFBOARD and armed: the last setpoint, as every setpoint (mode, link and
+      position rules);
+    - engaged in OFFBOARD and disarmed: a hold at the current estimate, so that the stream
+      lives on through the arming, and an armed vehicle holds where it stands rather than fly
+      to an old target. PX4 flies no setpoint disarmed (the controllers run only armed).
+    """
+    refusal = link_refusal(t, t.mode if priming else guided_mode, limits, require_armed=False)
+    if refusal is not None:
+        return refusal
+    if priming or t.armed:
+        return last
+    try:
+        return hold_target(t)
+    except SafetyRefusal as refusal:
+        return refusal

@@ -199,16 +199,38 @@ def test_a_pilot_mode_change_is_honoured_and_offboard_needs_a_stream_again(conne
         pilot.close()
 
 
-@pytest.mark.xfail(strict=True, reason="known: the bridge's takeoff() on PX4 is a mode change "
-                   "(AUTO.TAKEOFF) the bridge does not count as its own, so OFFBOARD -> arm -> "
-                   "takeoff (homing-onboard --takeoff's order) latches pilot_override; see "
-                   "docs/sitl.md, PX4 personality")
-def test_offboard_first_then_takeoff_as_homing_onboard_orders_it(connect) -> None:
+def test_offboard_first_then_takeoff_as_homing_onboard_orders_it(connect, tmp_path) -> None:
+    """homing-onboard --takeoff's order: OFFBOARD on the ground, arm, takeoff, steps. The
+    stream lives on while disarmed (PX4 arms in OFFBOARD only with it), the takeoff is an
+    OFFBOARD setpoint (no NAV_TAKEOFF, so no AUTO.TAKEOFF and no Hold afterwards), and the
+    mode is OFFBOARD from the request to the end."""
     with px4_sitl() as s:
-        v = connect(s.mavlink_url_for_peer)
+        log_path = tmp_path / "bridge.tlog"
+        v = connect(s.mavlink_url_for_peer, tlog_path=str(log_path))
         assert wait_until(lambda: v.telemetry().position_known, 10.0)
+        ground_down_m = v.telemetry().down_m
         assert v.set_mode("OFFBOARD").accepted
+        from_request = len(truth(s))
+        time.sleep(1.5)        # longer than COM_OF_LOSS_T, disarmed in OFFBOARD
+        assert v.telemetry().mode == "OFFBOARD" and not v.telemetry().armed
         assert v.arm().accepted
         assert v.takeoff(ALT_M).accepted
-        assert wait_until(lambda: -v.telemetry().down_m > ALT_M - 0.3, 20.0)
-        assert not v.pilot_override
+        assert wait_until(lambda: -v.telemetry().down_m > ALT_M - 0.05, 20.0)
+        assert not v.pilot_override and v.telemetry().mode == "OFFBOARD"
+        v.begin_homing()
+        step_north_east_and_confirm(v, s, 8.0)
+        assert {r["mode"] for r in truth(s)[from_request:]} == {"OFFBOARD"}
+        assert truth(s)[-1]["up_m"] == pytest.approx(ALT_M, abs=0.1)
+        v.close()
+    commands = sent(log_path, "COMMAND_LONG")
+    assert not [m for m in commands if m.command == mav.MAV_CMD_NAV_TAKEOFF]
+    t_mode = next(m._timestamp for m in commands if m.command == mav.MAV_CMD_DO_SET_MODE)
+    t_arm = next(m._timestamp for m in commands
+                 if m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM)
+    spt = [m for m in sent(log_path, "SET_POSITION_TARGET_LOCAL_NED") if m._timestamp >= t_mode]
+    stamps = [m._timestamp for m in spt]
+    assert max(b - a for a, b in zip(stamps, stamps[1:], strict=False)) < 0.5
+    disarmed = [m for m in spt if m._timestamp < t_arm]
+    assert len(disarmed) >= 10                     # 10 Hz for the 1.5 s disarmed in OFFBOARD
+    assert all(abs(m.z - ground_down_m) < 0.1 for m in disarmed)   # a hold where it stands
+    assert min(m.z for m in spt) == pytest.approx(ground_down_m - ALT_M, abs=0.1)
