@@ -237,10 +237,16 @@ class HomingController:
 
     # phases ------------------------------------------------------------------------------
     def _wait_ready(self) -> TelemetryLike:
+        return self._wait_until(
+            lambda tel: readiness(tel, self.cfg.max_position_age_s, self.guided))
+
+    def _wait_until(self, why_not: Callable[[TelemetryLike], str | None]) -> TelemetryLike:
+        """Telemetry once `why_not(telemetry)` is None; each new reason is logged, the first
+        is also said to the GCS."""
         said = None
         while True:
             tel = self._check()
-            reason = readiness(tel, self.cfg.max_position_age_s, self.guided)
+            reason = why_not(tel)
             if reason is None:
                 return tel
             if reason != said:
@@ -252,10 +258,16 @@ class HomingController:
 
     def _takeoff(self, alt_m: float) -> TelemetryLike:
         self._set_phase(Phase.TAKEOFF, f"to {alt_m:g} m")
+        # a position first: PX4's OFFBOARD (and its setpoint stream) needs one, and an
+        # autopilot that has just booted sets its EKF origin some seconds later
+        self._wait_until(lambda tel: telemetry_refusal(tel, self.cfg.max_position_age_s))
         for name, call in ((f"set_mode {self.guided}", lambda: self.vehicle.set_mode(self.guided)),
                            ("arm", self.vehicle.arm),
                            ("takeoff", lambda: self.vehicle.takeoff(alt_m))):
-            result = call()
+            try:
+                result = call()
+            except SafetyRefusal as refusal:   # the bridge's own rules said no
+                raise _Stop("refused", f"{name} refused: {refusal}", hold=False) from None
             if not result.accepted:
                 raise _Stop("refused", f"{name} refused: {result.text}", hold=False)
         deadline = self.clock() + 30.0 + 2.0 * alt_m

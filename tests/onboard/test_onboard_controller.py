@@ -30,6 +30,7 @@ from homing.deploy.formats.homing_log import HomingLog, read_log
 from homing.deploy.home import exit_code
 from homing.deploy.lens import LensModel
 from homing.deploy.pipeline import Look, Pipeline, home_bearing_from_look
+from homing.firmware_bridge import CommandResult, SafetyRefusal
 
 EXIT_OK, EXIT_NOT_HOME = ExitCode.OK, ExitCode.NOT_HOME
 
@@ -307,6 +308,42 @@ def test_waits_for_guided_and_armed(tmp_path: Path) -> None:
     waits = [r["reason"] for r in records if r["event"] == "waiting"]
     assert waits[0].startswith("mode is LOITER") and waits[-1] == "not armed"
     assert ("mode", "GUIDED") not in vehicle.commands    # never switches or arms by itself
+
+
+def test_takeoff_waits_for_a_position_before_the_first_command(tmp_path: Path) -> None:
+    """--takeoff on an autopilot that has just booted: no EKF origin yet (PX4 refuses OFFBOARD
+    without a position, and the bridge primes PX4's stream from it)."""
+    vehicle = FakeVehicle(1.0, 0.0)
+    vehicle.tel = replace(vehicle.tel, mode="LOITER", armed=False, down_m=None, north_m=None,
+                          east_m=None, origin_known=False)
+    virtual = VirtualTime()    # the origin and the first position after 2 s
+    virtual.at(2.0, lambda: setattr(vehicle, "tel", replace(
+        vehicle.tel, north_m=1.0, east_m=0.0, down_m=0.0, origin_known=True)))
+    virtual.at(60.0, virtual.set)
+    first_command_s: list[float] = []
+    mode = vehicle.set_mode
+    vehicle.set_mode = lambda m: (first_command_s.append(virtual.clock()), mode(m))[1]
+    outcome, records = _run(tmp_path, vehicle, stop=virtual, clock=virtual.clock,
+                            takeoff_alt_m=2.0)
+    assert first_command_s[0] >= 1.99 and vehicle.commands[:3] == [
+        ("mode", "GUIDED"), ("arm",), ("takeoff", 2.0)]
+    assert [r["reason"] for r in records if r["event"] == "waiting"] == [
+        "no local position estimate yet"]
+    assert outcome.outcome == "arrived"
+
+
+def test_takeoff_refused_by_the_bridge_stops_without_an_error(tmp_path: Path) -> None:
+    vehicle = FakeVehicle(1.0, 0.0)
+    vehicle.tel = replace(vehicle.tel, mode="LOITER", armed=False)
+
+    def refuse(mode: str) -> CommandResult:
+        raise SafetyRefusal("local position is 2.00 s old (limit 1.50 s)", "stale_position")
+
+    vehicle.set_mode = refuse
+    outcome, _ = _run(tmp_path, vehicle, takeoff_alt_m=2.0)
+    assert outcome.outcome == "refused" and exit_code(outcome.outcome) == EXIT_NOT_HOME
+    assert outcome.reason.startswith("set_mode GUIDED refused: local position is 2.00 s old")
+    assert vehicle.commands == []
 
 
 def test_every_outcome_the_controller_returns_has_an_exit_code() -> None:

@@ -9,7 +9,6 @@ test needs it, in file order. Truth comes from the SITL's side file (truth.jsonl
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import subprocess
@@ -19,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from onboard_sitl_support import finish, steps_sent, truth
 
 from homing.deploy.formats.homing_log import read_log
 from homing.deploy.formats.learning_flight import read_flight
@@ -122,10 +122,6 @@ def pilot(sitl: SitlProcess) -> Iterator[Pilot]:
     p.v.close()
 
 
-def _truth(sitl: SitlProcess) -> list[dict]:
-    return [json.loads(line) for line in sitl.truth_path.read_text().splitlines() if line]
-
-
 def _distance_to_nest(rec: dict) -> float:
     return math.hypot(rec["east_m"] - NEST_ENU[0], rec["north_m"] - NEST_ENU[1])
 
@@ -138,16 +134,6 @@ def _onboard(sitl: SitlProcess, model: Path, log: Path, *extra: str,
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _finish(proc: subprocess.Popen, timeout_s: float) -> tuple[int, str]:
-    try:
-        _, err = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        _, err = proc.communicate()
-        pytest.fail(f"homing-onboard did not finish in {timeout_s} s: {err[-2000:]}")
-    return proc.returncode, err
-
-
 def _wait_for(predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -155,41 +141,35 @@ def _wait_for(predicate, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
-def _steps_sent(log: Path) -> list[dict]:
-    if not log.exists():
-        return []
-    return [r for r in read_log(log) if r["event"] == "step" and r.get("command")]
-
-
 def test_dry_run_sends_nothing(sitl, pilot, small_model, tmp_path: Path) -> None:
-    before = _truth(sitl)[-1]
+    before = truth(sitl)[-1]
     log = tmp_path / "dry.jsonl"
     proc = _onboard(sitl, small_model, log, "--dry-run", "--max-steps", "3")
-    code, err = _finish(proc, 40)
+    code, err = finish(proc, 40)
     records = read_log(log)
     looks = [r for r in records if r["event"] == "step" and r["refusal"] is None]
     assert code == 3 and records[-1]["outcome"] == "max_steps", err
     assert len(looks) == 3 and all(r["command"] is None for r in looks)
     assert all(r["would_send"] is not None for r in looks)
-    after = _truth(sitl)[-1]
+    after = truth(sitl)[-1]
     moved = math.hypot(after["east_m"] - before["east_m"], after["north_m"] - before["north_m"])
     assert moved < 0.05 and after["mode"] == "GUIDED"
 
 
 def test_brings_the_vehicle_home_within_the_step_budget(sitl, pilot, small_model,
                                                         tmp_path: Path) -> None:
-    start = _truth(sitl)[-1]
+    start = truth(sitl)[-1]
     assert 2.3 < _distance_to_nest(start) < 2.7
     log = tmp_path / "homing.jsonl"
     proc = _onboard(sitl, small_model, log, "--max-steps", "40")
-    code, err = _finish(proc, 100)
+    code, err = finish(proc, 100)
     records = read_log(log)
     summary = records[-1]
     assert code == 0 and summary["outcome"] == "arrived", err[-2000:]
-    end = _truth(sitl)[-1]
+    end = truth(sitl)[-1]
     assert _distance_to_nest(end) < 0.75, (summary, end)
     assert end["mode"] == "LOITER"
-    steps = _steps_sent(log)
+    steps = steps_sent(log)
     assert len(steps) == summary["steps"] <= 40
     assert all(r["frame_age_s"] < 0.5 and r["refusal"] is None for r in steps)
 
@@ -199,10 +179,10 @@ def test_pilot_override_stops_it_at_once(sitl, pilot, small_model, tmp_path: Pat
     log = tmp_path / "override.jsonl"
     proc = _onboard(sitl, small_model, log, "--max-steps", "40")
     try:
-        _wait_for(lambda: len(_steps_sent(log)) >= 2, 40, "two homing steps")
+        _wait_for(lambda: len(steps_sent(log)) >= 2, 40, "two homing steps")
         pilot.set_mode("LOITER")
         t_override = time.monotonic()
-        code, err = _finish(proc, 10)
+        code, err = finish(proc, 10)
         exited_s = time.monotonic() - t_override
     finally:
         if proc.poll() is None:
@@ -211,7 +191,7 @@ def test_pilot_override_stops_it_at_once(sitl, pilot, small_model, tmp_path: Pat
     records = read_log(log)
     assert code == 0 and records[-1]["outcome"] == "pilot_override", err[-2000:]
     assert exited_s < 3.0
-    sent_after = [r for r in _steps_sent(log) if r["t_s"] > t_override]
+    sent_after = [r for r in steps_sent(log) if r["t_s"] > t_override]
     assert sent_after == []
 
 
@@ -225,12 +205,12 @@ def test_camera_loss_holds_the_vehicle(sitl, pilot, small_model, tmp_path: Path,
         proc = _onboard(sitl, small_model, log, "--max-steps", "40", "--camera-lost", "3",
                         "--camera-stall", "1", camera=url)
         try:
-            _wait_for(lambda: len(_steps_sent(log)) >= 2, 40, "two homing steps")
+            _wait_for(lambda: len(steps_sent(log)) >= 2, 40, "two homing steps")
             relay.cut.set()
             t_cut = time.monotonic()
             time.sleep(2.0)   # a step under way settles; then only holds may follow
-            held_at = _truth(sitl)[-1]
-            code, err = _finish(proc, 20)
+            held_at = truth(sitl)[-1]
+            code, err = finish(proc, 20)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -239,8 +219,8 @@ def test_camera_loss_holds_the_vehicle(sitl, pilot, small_model, tmp_path: Path,
     assert code == 3 and records[-1]["outcome"] == "camera_lost", err[-2000:]
     refusals = [r for r in records if r["event"] == "step" and r.get("refusal")]
     assert refusals and all("camera" in r["refusal"] for r in refusals)
-    assert [r for r in _steps_sent(log) if r["t_s"] > t_cut + 0.5] == []
-    end = _truth(sitl)[-1]
+    assert [r for r in steps_sent(log) if r["t_s"] > t_cut + 0.5] == []
+    end = truth(sitl)[-1]
     assert math.hypot(end["east_m"] - held_at["east_m"], end["north_m"] - held_at["north_m"]) \
         < 0.1
     assert end["mode"] == "GUIDED"   # holding in GUIDED, not flown off

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from onboard_sitl_support import untrained_model
 
-from homing.deploy.formats.calib import load_calibration
 from homing.deploy.formats.homing_log import read_log
 from homing.firmware_bridge import LinkConfig, MavlinkLink
 from homing.sitl.process import SitlProcess
@@ -30,20 +30,6 @@ pytestmark = pytest.mark.slow
 
 WORLD, SEED, SIZE, ALT_M, STEP_M, STEPS = "landmarks", 1, 240, 1.89, 0.25, 10
 NEST_ENU = tuple(build_world(WORLD, seed=SEED).nest_enu_m)
-
-
-def _untrained_model(calib: Path, out: Path, seed: int = 0) -> Path:
-    import torch
-
-    from homing.train.export import export_onnx
-    from homing.train.model import BearingNet
-
-    torch.manual_seed(seed)
-    state = {k: v.detach().numpy().astype(np.float32) for k, v in BearingNet().state_dict().items()}
-    state["fc1.weight"] = state["fc1.weight"] * np.float32(40.0)   # confident outputs
-    export_onnx(state, load_calibration(calib), out, dataset=None,
-                training={"note": "untrained test model", "seed": seed})
-    return out
 
 
 def _airborne(url: str) -> MavlinkLink:
@@ -68,7 +54,7 @@ def fly(vehicle_model: str, tmp: Path, *onboard_args: str) -> list[dict]:
         calib.write_bytes(sitl.calib_path.read_bytes())
         model = tmp / "model.onnx"
         if not model.exists():
-            _untrained_model(calib, model)
+            untrained_model(calib, model)
         pilot = _airborne(sitl.peer_urls[1])
         pilot.end_homing()
         log = tmp / f"homing-{vehicle_model}-{len(onboard_args)}.jsonl"
