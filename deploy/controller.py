@@ -237,8 +237,26 @@ class HomingController:
 
     # phases ------------------------------------------------------------------------------
     def _wait_ready(self) -> TelemetryLike:
-        return self._wait_until(
-            lambda tel: readiness(tel, self.cfg.max_position_age_s, self.guided))
+        """Until the pilot has selected the guided mode and armed. Standing by first lets PX4
+        take the pilot's OFFBOARD (it needs a setpoint stream); the controller never selects
+        the mode itself here."""
+        standing = False
+
+        def why_not(tel: TelemetryLike) -> str | None:
+            nonlocal standing
+            standing = standing or self._stand_by()
+            return readiness(tel, self.cfg.max_position_age_s, self.guided)
+
+        return self._wait_until(why_not)
+
+    def _stand_by(self) -> bool:
+        """True once the vehicle stands by for the pilot's hand-over; a refusal (no position
+        yet) is tried again on the next wait."""
+        try:
+            self.vehicle.stand_by()
+        except SafetyRefusal:
+            return False
+        return True
 
     def _wait_until(self, why_not: Callable[[TelemetryLike], str | None]) -> TelemetryLike:
         """Telemetry once `why_not(telemetry)` is None; each new reason is logged, the first

@@ -84,6 +84,11 @@ class VehicleLink(Protocol):
         """End the session: later mode changes are not pilot overrides."""
         ...
 
+    def stand_by(self) -> object:
+        """Let the pilot hand the vehicle over by selecting the guided mode (PX4: a hold stream
+        without a mode command, as OFFBOARD needs one; nothing on ArduPilot)."""
+        ...
+
     def goto(self, target: PositionTarget) -> None:
         """An absolute local-NED position and yaw target, after the bridge's safety rules."""
         ...

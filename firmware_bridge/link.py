@@ -6,7 +6,10 @@ event thread calls the caller's `on_event`. Every send goes through `_send` unde
 
 Safety rules live here, not in callers: a setpoint is sent only in the flavour's guided mode,
 armed, with the autopilot heard within `SafetyLimits.link_timeout_s`, inside the geofence and
-within the step limit. Once the mode leaves the guided mode while the bridge is engaged,
+within the step limit. (PX4's OFFBOARD stream is the one exception, and only ever a hold at the
+vehicle's own estimate: disarmed in OFFBOARD, and outside it while priming our OFFBOARD request
+or standing by for the pilot's; PX4 flies no setpoint there, it only needs the stream; see
+safety.stream_setpoint.) Once the mode leaves the guided mode while the bridge is engaged,
 `pilot_override` latches: the bridge never switches the mode back (ArduPilot issue 1068), and
 refuses setpoints and mode changes until the pilot has put the mode back and the caller starts a
 new session with `begin_homing()`.
@@ -49,6 +52,7 @@ from homing.firmware_bridge.ownership import (
 from homing.firmware_bridge.receive import CacheUpdate, Inbound, Message, TelemetryCache
 from homing.firmware_bridge.safety import (
     FenceCentre,
+    StreamPhase,
     hold_target,
     link_refusal,
     setpoint_refusal,
@@ -143,6 +147,7 @@ class MavlinkLink:
         self._own_mode: ModeCommand | None = None
         self._stream_target: PositionTarget | None = None
         self._priming = False
+        self._standby = False       # PX4: streaming for the pilot's switch to OFFBOARD
         self._streams_requested_with = ""
         self._threads: list[threading.Thread] = []
         self._closed = False
@@ -290,6 +295,7 @@ class MavlinkLink:
                     self._session = None
                     self._stream_target = None
             self._priming = False
+            self._standby = False   # our own mode command ends the stand-by
             if not result.accepted and not self._engaged:
                 self._stream_target = None
         log.info("set_mode %s: %s %s", mode, result.result_name, result.text)
@@ -354,6 +360,11 @@ class MavlinkLink:
             self._session = _Session(FenceCentre(start.north_m, start.east_m, start.down_m),
                                      time.monotonic())
             self._engaged = True
+            self._standby = False
+            if flavour.streams_setpoints and self._stream_target is None:
+                # PX4 leaves OFFBOARD a second after the last setpoint: hold here until the
+                # first step (after an override the stream was stopped)
+                self._stream_target = start
             if self._override:
                 log.info("new homing session: pilot override cleared")
             self._override = False
@@ -362,11 +373,43 @@ class MavlinkLink:
         return start
 
     def end_homing(self) -> None:
-        """End the session: later mode changes are not pilot overrides."""
+        """End the session (and a stand-by): later mode changes are not pilot overrides."""
         with self._state_lock:
             self._session = None
             self._engaged = False
+            self._standby = False
             self._stream_target = None
+
+    def stand_by(self) -> PositionTarget | None:
+        """PX4: let the pilot switch to OFFBOARD, also after an override. Returns the first
+        hold target (None on a flavour whose guided mode needs no stream: ArduPilot's GUIDED
+        can be selected at any time).
+
+        The bridge never enters OFFBOARD by itself after a pilot override (set_mode is refused
+        while the latch is closed), and PX4 refuses the pilot's own switch to OFFBOARD unless
+        setpoints are streaming (armed: the mode's requirement, offboardCheck.cpp). So this
+        streams, and commands no mode: outside OFFBOARD a hold at the current estimate, renewed
+        at every tick (PX4 flies no setpoint outside OFFBOARD; it is only the proof of life);
+        once the heartbeat shows the pilot's OFFBOARD, a hold where it was. Nothing else is
+        sent until begin_homing() (which clears the latch, the mode being OFFBOARD); steps are
+        refused until then. It ends with begin_homing(), end_homing(), our own set_mode, or the
+        first tick whose link or position rules fail (stale link, no position)."""
+        flavour = self._require_flavour()
+        if not flavour.streams_setpoints:
+            return None
+        with self._state_lock:
+            if self._closed:
+                self._refuse("stand_by", SafetyRefusal("the link is closed", "closed"))
+            if self._engaged:
+                return self._stream_target
+            t = self.telemetry()
+            target = self._hold_or_refuse(
+                "stand_by", t, link_refusal(t, t.mode, self.limits, require_armed=False))
+            self._stream_target = target
+            self._standby = True
+        log.info("standing by for the pilot's OFFBOARD: holding at N %.2f E %.2f D %.2f",
+                 target.north_m, target.east_m, target.down_m)
+        return target
 
     def goto(self, target: PositionTarget) -> None:
         """SET_POSITION_TARGET_LOCAL_NED (absolute LOCAL_NED, type_mask 2552) after every safety
@@ -499,6 +542,7 @@ class MavlinkLink:
                 self._session = _Session(FenceCentre(start.north_m, start.east_m,
                                                      start.down_m), time.monotonic())
                 self._engaged = True
+                self._standby = False
                 log.info("homing session started at N %.2f E %.2f D %.2f (first setpoint)",
                          start.north_m, start.east_m, start.down_m)
             if refusal is None and check_target:
@@ -549,12 +593,7 @@ class MavlinkLink:
             if refusal is None and self._session is not None:
                 refusal = SafetyRefusal("a homing session is active; take off before it "
                                         "begins", "session_active")
-            if refusal is not None:
-                self._refuse("takeoff", refusal)
-            try:
-                here = hold_target(t)
-            except SafetyRefusal as no_pose:
-                self._refuse("takeoff", no_pose)
+            here = self._hold_or_refuse("takeoff", t, refusal)
             target = PositionTarget(here.north_m, here.east_m, here.down_m - alt_m,
                                     here.yaw_rad)
             self._stream_target = target
@@ -562,6 +601,16 @@ class MavlinkLink:
         log.info("takeoff in OFFBOARD: setpoint D %.2f (%.2f m above the estimate)",
                  target.down_m, alt_m)
         return CommandResult(True, "ACCEPTED", f"OFFBOARD setpoint {alt_m:g} m above")
+
+    def _hold_or_refuse(self, what: str, t: Telemetry, refusal: SafetyRefusal | None
+                        ) -> PositionTarget:
+        """A hold at `t`'s estimate, unless `refusal` (or the lack of a pose) refuses `what`."""
+        if refusal is not None:
+            self._refuse(what, refusal)
+        try:
+            return hold_target(t)
+        except SafetyRefusal as no_pose:
+            self._refuse(what, no_pose)
 
     def _prime_setpoint_stream(self) -> None:
         """PX4: stream a hold setpoint for a second before asking for OFFBOARD."""
@@ -575,20 +624,24 @@ class MavlinkLink:
         time.sleep(OFFBOARD_PRIME_S)
 
     def _stream_tick(self) -> None:
-        """PX4: resend the last setpoint while engaged in OFFBOARD (or priming for it); while
-        engaged and disarmed, a hold at the current estimate (safety.stream_setpoint)."""
+        """PX4: resend the last setpoint while engaged in OFFBOARD (or priming for it, or
+        standing by for the pilot's switch to it); holds as safety.stream_setpoint says."""
         flavour = self.flavour
         if flavour is None or not flavour.streams_setpoints:
             return
         with self._state_lock:
-            target, priming = self._stream_target, self._priming
-            if target is None or (not priming and not self._engaged) or self._override:
+            target = self._stream_target
+            phase: StreamPhase = ("priming" if self._priming else "engaged" if self._engaged
+                                  else "standby")
+            if target is None or (phase == "standby" and not self._standby) or (
+                    self._override and not self._standby):
                 return
             t = self.telemetry()
-            sent = stream_setpoint(t, target, flavour.guided_mode, self.limits, priming)
+            sent = stream_setpoint(t, target, flavour.guided_mode, self.limits, phase)
             if isinstance(sent, SafetyRefusal):
                 log.warning("setpoint stream stopped: %s [%s]", sent.reason, sent.code)
                 self._stream_target = None
+                self._standby = False
                 return
             self._stream_target = sent
         self._send_setpoint(sent)
@@ -650,7 +703,7 @@ class MavlinkLink:
 
     def _restream_async(self) -> None:
         with self._state_lock:
-            if self._restream_pending:
+            if self._restream_pending or self._stop.is_set():
                 return
             self._restream_pending = True
 
@@ -673,7 +726,9 @@ class MavlinkLink:
     def _send(self, msg: Message) -> None:
         with self._send_lock:
             transport = self._transport
-            if transport is None or transport.closed:
+            # nothing leaves once close() has begun: its joins take a while, and a thread that
+            # is still running (a late frame's telemetry re-request) must not speak for us
+            if transport is None or transport.closed or self._stop.is_set():
                 return
             if self._tx.signing.sign_outgoing:
                 self._tx.signing.timestamp = max(self._tx.signing.timestamp,
@@ -834,7 +889,8 @@ class MavlinkLink:
     def _react(self, update: CacheUpdate, now: float) -> None:
         restored = False
         with self._state_lock:
-            if not self._link_ok:
+            # close() marks the link down: a frame read while it closes restores nothing
+            if not self._link_ok and not self._stop.is_set():
                 self._link_ok = True
                 restored = True
                 if self._peers is not None:
@@ -875,6 +931,7 @@ class MavlinkLink:
             return
         self._override = True
         self._engaged = False
+        self._standby = False
         self._stream_target = None
         log.warning("pilot override: mode changed %s -> %s; no more setpoints until the pilot "
                     "returns to %s and a new homing session begins", old, new,

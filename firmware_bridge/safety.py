@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 from homing.firmware_bridge.codec import finite
 from homing.firmware_bridge.types import (
@@ -93,28 +94,40 @@ def hold_target(t: Telemetry) -> PositionTarget:
     return PositionTarget(t.north_m, t.east_m, t.down_m, t.yaw_rad)
 
 
+# What PX4's OFFBOARD stream is for at the moment (link.py): priming our own OFFBOARD request,
+# standing by for the pilot's, or flying in OFFBOARD (engaged).
+StreamPhase = Literal["priming", "standby", "engaged"]
+
+
 def stream_setpoint(t: Telemetry, last: PositionTarget, guided_mode: str,
-                    limits: SafetyLimits, priming: bool) -> PositionTarget | SafetyRefusal:
+                    limits: SafetyLimits, phase: StreamPhase) -> PositionTarget | SafetyRefusal:
     """PX4's OFFBOARD stream, one tick: the setpoint to resend, or why the stream stops.
 
     PX4 needs the stream (its offboard "proof of life") before it accepts OFFBOARD, before it
     arms in OFFBOARD and all the while in OFFBOARD: offboardCheck.cpp counts the signal lost
     once the last setpoint is older than COM_OF_LOSS_T (1 s), and PX4's docs
     (flight_modes/offboard.md) say the stream must be active "before arming in offboard mode
-    or switching to offboard mode when flying". So:
+    or switching to offboard mode when flying". PX4 flies a setpoint only in OFFBOARD and only
+    armed (mavlink_receiver.cpp publishes it "only ... once in OFFBOARD"; the controllers run
+    armed). So:
 
     - priming (before our own OFFBOARD request): the hold target, in the current mode, armed
       or not;
+    - standby (for the pilot's switch to OFFBOARD; the bridge asks for no mode): outside
+      OFFBOARD a hold at the current estimate, refreshed every tick, so that the vehicle holds
+      where it is when the switch comes; in OFFBOARD the last one (it holds there);
     - engaged in OFFBOARD and armed: the last setpoint, as every setpoint (mode, link and
       position rules);
     - engaged in OFFBOARD and disarmed: a hold at the current estimate, so that the stream
       lives on through the arming, and an armed vehicle holds where it stands rather than fly
-      to an old target. PX4 flies no setpoint disarmed (the controllers run only armed).
+      to an old target.
     """
-    refusal = link_refusal(t, t.mode if priming else guided_mode, limits, require_armed=False)
+    engaged = phase == "engaged"
+    refusal = link_refusal(t, guided_mode if engaged else t.mode, limits, require_armed=False)
     if refusal is not None:
         return refusal
-    if priming or t.armed:
+    if phase == "priming" or (engaged and t.armed) or (
+            phase == "standby" and t.mode == guided_mode):
         return last
     try:
         return hold_target(t)

@@ -329,3 +329,39 @@ def test_tlog_holds_both_directions_and_mavlogdump_reads_it(fake, connect, tmp_p
     ours = [line for line in out.splitlines() if "MAV_TYPE_ONBOARD_CONTROLLER" in line
             or "type : 18," in line]
     assert ours and all("HEARTBEAT" in line for line in ours)
+
+
+def test_a_frame_read_while_the_link_closes_sends_nothing(fake, connect) -> None:
+    """close() stops the threads, marks the link down, then joins the threads (up to 2 s
+    each) before it closes the port. A frame the receive thread reads in that window used to
+    look like a restored link and re-request telemetry from a closing link."""
+    ap = fake()
+    v = connect(ap.url)
+    assert wait_until(lambda: v.telemetry().position_known)
+    # what a late frame finds inside close(): stopped and marked down, the port still open
+    with v._state_lock:
+        v._link_ok = False
+    v._stop.set()
+    writes: list[bytes] = []
+    v._transport.write = writes.append
+    beat = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                         mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                         mav.MAV_STATE_STANDBY, 3)
+    v._ingest(beat.pack(mav.MAVLink(None, srcSystem=ap.sysid, srcComponent=ap.compid)),
+              time.monotonic())
+    assert "link_restored" not in [e.kind for e in v.events]
+    assert not v._restream_pending and not v.telemetry().link_ok
+    v._request_streams()           # and whatever still runs, nothing leaves any more
+    v.status_text("after close")
+    assert writes == []
+
+
+def test_stand_by_is_a_no_op_on_ardupilot(fake, connect) -> None:
+    """GUIDED needs no stream: the pilot can select it at any time."""
+    ap = fake()
+    v = connect(ap.url)
+    assert wait_until(lambda: v.telemetry().position_known)
+    t0 = time.monotonic()
+    assert v.stand_by() is None
+    time.sleep(0.3)
+    assert setpoints(ap, t0) == []

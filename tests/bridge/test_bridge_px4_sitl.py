@@ -190,13 +190,69 @@ def test_a_pilot_mode_change_is_honoured_and_offboard_needs_a_stream_again(conne
         assert ack is not None and ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
         time.sleep(1.2)
         assert v.telemetry().mode == "LOITER"
-        # read our tlog before close(): a frame that arrives while the link closes can make it
-        # re-request telemetry (a close race of the link, not a flight command)
+        v.close()       # nothing leaves while it closes either (no telemetry re-request)
         ours = [m for m in tlog(log_path) if m.get_srcComponent() == 191
                 and m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG")
                 and m._timestamp >= t_override]
         assert ours == []
         pilot.close()
+
+
+def test_after_an_override_offboard_comes_back_only_by_the_pilots_switch(connect,
+                                                                         tmp_path) -> None:
+    """The policy: after a pilot override the bridge never re-enters OFFBOARD by itself. The
+    caller may stand by (a hold stream, no mode command) so that PX4 takes the pilot's own
+    switch to OFFBOARD; nothing moves the vehicle until begin_homing() after that switch."""
+    with px4_sitl(peers=2) as s:
+        log_path = tmp_path / "bridge.tlog"
+        v = connect(s.peer_urls[0], tlog_path=str(log_path))
+        airborne_in_offboard(v)
+        assert v.wait_settled(v.step(PositionStep(0.25, 0.0, 0.0)), 0.05, 8.0)
+        pilot = gcs(s.peer_urls[1])
+        drain(pilot)
+        pilot.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, AUTO_LOITER)
+        assert wait_until(lambda: v.pilot_override, 3.0)
+        t_override = time.time()
+        time.sleep(1.5)
+        assert v.telemetry().mode == "LOITER"            # not by itself, and not refused:
+        with pytest.raises(SafetyRefusal) as e:          # the bridge will not ask for it
+            v.set_mode("OFFBOARD")
+        assert e.value.code == "pilot_override"
+        with pytest.raises(SafetyRefusal) as e:
+            v.begin_homing()                             # the pilot must put it back first
+        assert e.value.code == "pilot_override"
+        t_standby = time.time()
+        held = v.stand_by()
+        assert held is not None and v.pilot_override
+        time.sleep(0.5)
+        drain(pilot)
+        pilot.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0,
+                                    mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+        ack = gcs_ack(pilot, mav.MAV_CMD_DO_SET_MODE)
+        assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED   # the stream is there
+        assert wait_until(lambda: v.telemetry().mode == "OFFBOARD", 3.0)
+        still = truth(s)[-1]
+        time.sleep(1.5)                                  # > COM_OF_LOSS_T: it stays, and holds
+        last = truth(s)[-1]
+        assert last["mode"] == "OFFBOARD" and v.telemetry().mode == "OFFBOARD"
+        assert math.dist((last["north_m"], last["east_m"]),
+                         (still["north_m"], still["east_m"])) < 0.05
+        with pytest.raises(SafetyRefusal) as e:          # still the pilot's until a new session
+            v.step(PositionStep(0.25, 0.0, 0.0))
+        assert e.value.code == "pilot_override"
+        v.begin_homing()
+        assert not v.pilot_override
+        step_north_east_and_confirm(v, s, 8.0)
+        pilot.close()
+        v.close()
+    ours = [m for m in tlog(log_path) if m.get_srcComponent() == 191
+            and m._timestamp >= t_override]
+    assert not [m for m in ours if m.get_type() == "COMMAND_LONG"
+                and m.command == mav.MAV_CMD_DO_SET_MODE]
+    spt = [m for m in ours if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert spt and spt[0]._timestamp >= t_standby      # nothing between the override and it
+    standing = [m for m in spt if m._timestamp < t_standby + 0.5]
+    assert all(abs(m.z - held.down_m) < 0.1 for m in standing)
 
 
 def test_offboard_first_then_takeoff_as_homing_onboard_orders_it(connect, tmp_path) -> None:

@@ -16,7 +16,12 @@ from homing.firmware_bridge import (
     Telemetry,
     target_from_step,
 )
-from homing.firmware_bridge.safety import hold_target, link_refusal, setpoint_refusal
+from homing.firmware_bridge.safety import (
+    hold_target,
+    link_refusal,
+    setpoint_refusal,
+    stream_setpoint,
+)
 
 LIMITS = SafetyLimits(max_distance_m=10.0, max_altitude_change_m=2.0, max_step_m=1.0,
                       link_timeout_s=1.5)
@@ -109,3 +114,34 @@ def test_telemetry_is_immutable() -> None:
         t.north_m = 5.0  # type: ignore[misc]
     with pytest.raises(TypeError):
         t.last_heard_t_s["HEARTBEAT"] = 1.0  # type: ignore[index]
+
+
+# PX4's OFFBOARD stream, one tick: (phase, mode, armed) -> what goes out
+OLD = PositionTarget(5.0, 5.0, -3.0, 1.0)       # an earlier target, far from the vehicle
+HERE = PositionTarget(1.0, 2.0, -2.0, 0.3)      # telemetry()'s estimate and yaw
+
+
+@pytest.mark.parametrize(("phase", "mode", "armed", "expected"), [
+    ("priming", "LOITER", False, OLD),     # the hold it primed with, in any mode
+    ("priming", "LOITER", True, OLD),
+    ("engaged", "OFFBOARD", True, OLD),    # flying: the last setpoint
+    ("engaged", "OFFBOARD", False, HERE),  # disarmed in OFFBOARD: a hold where it stands
+    ("engaged", "LOITER", True, "mode"),   # left OFFBOARD: the stream stops
+    ("standby", "LOITER", True, HERE),     # for the pilot's switch: a hold, renewed
+    ("standby", "POSCTL", False, HERE),
+    ("standby", "OFFBOARD", True, OLD),    # the pilot switched: it holds where it was
+])
+def test_the_offboard_stream_tick(phase, mode, armed, expected) -> None:
+    t = telemetry(autopilot="px4", mode=mode, armed=armed)
+    sent = stream_setpoint(t, OLD, "OFFBOARD", LIMITS, phase)
+    if isinstance(expected, str):
+        assert isinstance(sent, SafetyRefusal) and sent.code == expected
+    else:
+        assert sent == expected
+
+
+@pytest.mark.parametrize("phase", ["priming", "engaged", "standby"])
+def test_the_offboard_stream_stops_on_a_stale_link_in_every_phase(phase) -> None:
+    t = telemetry(autopilot="px4", mode="OFFBOARD", heard_age_s=2.0)
+    sent = stream_setpoint(t, OLD, "OFFBOARD", LIMITS, phase)
+    assert isinstance(sent, SafetyRefusal) and sent.code == "stale_link"

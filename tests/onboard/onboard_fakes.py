@@ -42,6 +42,7 @@ class FakeVehicle:
         self.commands: list[tuple] = []
         self.texts: list[str] = []
         self.pilot_override = False
+        self.stood_by = 0
         self.on_goto = None   # hook: called after each goto
 
     def telemetry(self) -> Tel:
@@ -63,6 +64,9 @@ class FakeVehicle:
 
     def end_homing(self) -> None:
         pass
+
+    def stand_by(self) -> None:
+        self.stood_by += 1      # not a command: ArduPilot's GUIDED needs no stream
 
     def close(self) -> None:
         pass

@@ -308,6 +308,7 @@ def test_waits_for_guided_and_armed(tmp_path: Path) -> None:
     waits = [r["reason"] for r in records if r["event"] == "waiting"]
     assert waits[0].startswith("mode is LOITER") and waits[-1] == "not armed"
     assert ("mode", "GUIDED") not in vehicle.commands    # never switches or arms by itself
+    assert vehicle.stood_by == 1          # it stood by once for the pilot's hand-over (PX4)
 
 
 def test_takeoff_waits_for_a_position_before_the_first_command(tmp_path: Path) -> None:

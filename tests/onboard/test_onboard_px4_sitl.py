@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 from onboard_sitl_support import finish, steps_sent, truth, untrained_model
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from homing.deploy.formats.homing_log import read_log
 from homing.firmware_bridge import LinkConfig, MavlinkLink
@@ -46,11 +47,12 @@ def px4_vehicle(tmp: Path) -> Iterator[tuple[SitlProcess, Path]]:
         yield sitl, untrained_model(calib, tmp / "model.onnx")
 
 
-def onboard(sitl: SitlProcess, model: Path, tmp: Path, *extra: str) -> subprocess.Popen:
+def onboard(sitl: SitlProcess, model: Path, tmp: Path, *extra: str,
+            takeoff: bool = True) -> subprocess.Popen:
     argv = [sys.executable, "-m", "homing.deploy.onboard", "--mavlink", sitl.peer_urls[0],
             "--camera", sitl.camera_url, "--model", str(model),
             "--calib", str(tmp / "calib.yaml"), "--log", str(tmp / "homing.jsonl"),
-            "--tlog", str(tmp / "onboard.tlog"), "--takeoff", str(ALT_M),
+            "--tlog", str(tmp / "onboard.tlog"), *(["--takeoff", str(ALT_M)] if takeoff else []),
             "--step-m", str(STEP_M), "--min-confidence", "0", "--arrival-window", "50",
             # the first frames of a fresh SITL camera can take seconds on a loaded machine
             "--camera-lost", "60", *extra]
@@ -89,7 +91,8 @@ def test_takeoff_offboard_first_then_steps(tmp_path: Path) -> None:
     assert path > 0.8 * steps * STEP_M
     commands = sent_by_onboard(tmp_path / "onboard.tlog", "COMMAND_LONG")
     assert [m.command for m in commands if m.command in (
-        176, 400, 22)] == [176, 400]     # DO_SET_MODE OFFBOARD, ARM; no NAV_TAKEOFF (22)
+        mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF)
+    ] == [mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM]   # no NAV_TAKEOFF
 
 
 def test_a_pilots_hold_during_the_steps_is_an_override(tmp_path: Path) -> None:
@@ -121,5 +124,54 @@ def test_a_pilots_hold_during_the_steps_is_an_override(tmp_path: Path) -> None:
                      (still["east_m"], still["north_m"])) < 0.05
     # the bridge asked for OFFBOARD once, and never again after the pilot's Hold
     modes = [m for m in sent_by_onboard(tmp_path / "onboard.tlog", "COMMAND_LONG")
-             if m.command == 176]
+             if m.command == mav.MAV_CMD_DO_SET_MODE]
     assert len(modes) == 1 and modes[0].param2 == 6
+
+
+def test_the_pilots_hand_over_to_offboard_without_takeoff(tmp_path: Path) -> None:
+    """Without --takeoff homing-onboard waits for the pilot's OFFBOARD and armed. PX4 takes the
+    pilot's OFFBOARD only while setpoints stream, so homing-onboard stands by with a hold
+    stream; it never selects a mode or arms itself."""
+    steps = 3
+    with px4_vehicle(tmp_path) as (sitl, model):
+        pilot = MavlinkLink.connect(LinkConfig(url=sitl.peer_urls[1]))
+        proc = None
+        try:
+            deadline = time.monotonic() + 30
+            while not pilot.telemetry().position_known:
+                assert time.monotonic() < deadline, "no position from the SITL"
+                time.sleep(0.1)
+            # MAVSDK's order: arm in Hold, NAV_TAKEOFF (AUTO.TAKEOFF, then Hold)
+            assert pilot.arm().accepted and pilot.takeoff(ALT_M).accepted
+            while not (pilot.telemetry().mode == "LOITER" and -pilot.telemetry().down_m > 2.0):
+                assert time.monotonic() < deadline, "takeoff did not complete"
+                time.sleep(0.1)
+            # nothing streams yet: PX4 refuses OFFBOARD
+            offboard = (mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+            assert pilot._command_long(*offboard).result_name == "TEMPORARILY_REJECTED"
+            proc = onboard(sitl, model, tmp_path, "--max-steps", str(steps), takeoff=False)
+            log_path = tmp_path / "homing.jsonl"
+            while not (log_path.exists() and any(r["event"] == "waiting"
+                                                 for r in read_log(log_path))):
+                if proc.poll() is not None or time.monotonic() > deadline + 60:
+                    pytest.fail(f"homing-onboard did not wait: {finish(proc, 5)}")
+                time.sleep(0.1)
+            time.sleep(1.5)      # PX4's docs: the signal for more than a second before
+            t_switch = time.time()
+            assert pilot._command_long(*offboard).accepted      # the pilot's switch
+            code, err = finish(proc, 120)
+            t_exit = time.time()
+            records = truth(sitl)
+        finally:
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            pilot.close()
+    log = read_log(tmp_path / "homing.jsonl")
+    assert code == 3 and log[-1]["outcome"] == "max_steps", err[-2000:]
+    assert len(steps_sent(tmp_path / "homing.jsonl")) == steps
+    flight = [r for r in records if t_switch + 1.0 <= r["t_unix_s"] <= t_exit]
+    assert {r["mode"] for r in flight} == {"OFFBOARD"}
+    commands = sent_by_onboard(tmp_path / "onboard.tlog", "COMMAND_LONG")
+    assert not [m for m in commands if m.command in (
+        mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF)]

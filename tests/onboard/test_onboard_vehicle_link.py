@@ -17,8 +17,8 @@ from homing.firmware_bridge import LinkConfig, MavlinkLink, SafetyLimits, Teleme
 
 DEPLOY = Path(homing.deploy.__path__[0])
 MEMBERS = ("arm", "begin_homing", "close", "end_homing", "goto", "guided_mode", "hold",
-           "named_value_float", "pilot_override", "set_mode", "status_text", "takeoff",
-           "telemetry", "wait_settled")
+           "named_value_float", "pilot_override", "set_mode", "stand_by", "status_text",
+           "takeoff", "telemetry", "wait_settled")
 
 
 def protocol_members(protocol: type) -> list[str]:
