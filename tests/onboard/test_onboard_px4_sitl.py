@@ -2,7 +2,9 @@
 personality (`homing-sitl run --autopilot px4`), in its own order: OFFBOARD on the ground,
 arm, take off, steps. The bridge keeps the OFFBOARD stream alive while disarmed (PX4 arms in
 OFFBOARD only with it) and takes off with an OFFBOARD setpoint, so the mode is OFFBOARD from the
-request to the end; a pilot's change to Hold during the steps is still an override.
+request to the end; a pilot's change to Hold during the steps is still an override. Without
+--takeoff, homing-onboard stands by (a hold stream, no mode command) so that PX4 takes the
+pilot's own switch to OFFBOARD.
 
 The model is a seeded untrained BearingNet (steps in reproducible directions, not a good model);
 the arrival test is switched off (a window longer than the flight). Nothing is asserted on
@@ -88,7 +90,9 @@ def test_takeoff_offboard_first_then_steps(tmp_path: Path) -> None:
     assert max(r["up_m"] for r in flight) == pytest.approx(ALT_M, abs=0.15)
     path = sum(math.dist((a["east_m"], a["north_m"]), (b["east_m"], b["north_m"]))
                for a, b in zip(flight, flight[1:], strict=False))
-    assert path > 0.8 * steps * STEP_M
+    # every look waits until settled: all steps but the last are flown (the stop's hold may
+    # cut the last one short)
+    assert path > 0.8 * (steps - 1) * STEP_M
     commands = sent_by_onboard(tmp_path / "onboard.tlog", "COMMAND_LONG")
     assert [m.command for m in commands if m.command in (
         mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF)
