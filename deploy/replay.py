@@ -39,7 +39,9 @@ from homing.deploy.decisions import (
 from homing.deploy.formats.calib import CalibrationError, load_calibration
 from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.deploy.formats.homing_log import FrameStore, HomingLogError, read_log
+from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
 from homing.deploy.pipeline import Pipeline
+from homing.deploy.refine import ViewHoming
 
 DESCRIPTION = ("Run the onboard pipeline again on a flight's recorded frames and show where its "
                "decisions differ.")
@@ -125,6 +127,23 @@ def controller_config(start: dict[str, Any], where: str) -> ControllerConfig:
         raise ReplayError(f"{where}: start line controller settings: {e}") from None
 
 
+def view_of_flight(start: dict[str, Any], memory: str | Path | None, where: str
+                   ) -> ViewHoming | None:
+    """The flight's homing by view (its --method view and memory, or `memory` instead), or
+    None for a flight homed by the network alone."""
+    if start.get("method") != "view":
+        return None
+    path = memory or start.get("memory_path")
+    if not path:
+        raise ReplayError(f"{where}: the flight homed by view but names no memory file "
+                          "(give --memory)")
+    try:
+        return ViewHoming.from_memory(load_view_memory(path),
+                                      adaptive_step=bool(start.get("adaptive_step", True)))
+    except ViewMemoryError as e:
+        raise ReplayError(str(e)) from None
+
+
 def recorded_decision(rec: dict[str, Any]) -> Decision:
     sent = rec.get("command") or rec.get("would_send")
     decision = rec.get("decision") or (STEP if sent else HOLD)
@@ -139,7 +158,7 @@ def recorded_decision(rec: dict[str, Any]) -> Decision:
 
 
 def replay_look(pipeline: Pipeline, image: Any, rec: dict[str, Any], history: LookHistory,
-                cfg: ControllerConfig) -> Decision:
+                cfg: ControllerConfig, view: ViewHoming | None = None) -> Decision:
     """The controller's decision for a recorded look (frame + telemetry), as in _homing."""
     from homing.deploy.engine import InferenceRefused
     from homing.deploy.unwarp import FrameError
@@ -150,7 +169,7 @@ def replay_look(pipeline: Pipeline, image: Any, rec: dict[str, Any], history: Lo
         return Decision(HOLD, None, None, f"inference refused: {e}", None)
     origin = rec.get("step_from_ne")   # where the flight started its step (step_origin)
     d = decide_look(look, rec["north_m"], rec["east_m"], history, cfg,
-                    None if origin is None else (float(origin[0]), float(origin[1])))
+                    None if origin is None else (float(origin[0]), float(origin[1])), view)
     target = None if d.plan is None else (d.plan.north_m, d.plan.east_m, d.plan.yaw_rad)
     return Decision(d.decision, look.relative_rad, look.confidence, d.refusal, target)
 
@@ -197,7 +216,7 @@ def compare(a: Decision, b: Decision, tolerance_deg: float = 0.0) -> tuple[float
 def replay_log(log: str | Path, frames: str | Path | None = None,
                model: str | Path | None = None, calib: str | Path | None = None, *,
                run: int = -1, threads: int | None = None, min_confidence: float | None = None,
-               tolerance_deg: float = 0.0) -> ReplayReport:
+               tolerance_deg: float = 0.0, memory: str | Path | None = None) -> ReplayReport:
     """Replays one run of a flight log; defaults (frames folder, model, calibration, threads,
     controller settings) come from the run's start line."""
     from homing.deploy.engine import InferenceEngine, ModelError
@@ -228,6 +247,7 @@ def replay_log(log: str | Path, frames: str | Path | None = None,
         raise ReplayError(str(e)) from None
     # the flight's own look (a log from before multi-gaze looks had one gaze)
     pipeline = Pipeline(lens, engine, unwarp_lens=unwarp_lens, gazes=int(start.get("gazes", 1)))
+    view = view_of_flight(start, memory, where)
     history = LookHistory()
     rows = []
     steps = [r for r in records if r["event"] == "step"]
@@ -241,7 +261,7 @@ def replay_log(log: str | Path, frames: str | Path | None = None,
                 image = FrameStore.load(frames, name)
             except HomingLogError as e:
                 raise ReplayError(str(e)) from None
-            replayed = replay_look(pipeline, image, rec, history, cfg)
+            replayed = replay_look(pipeline, image, rec, history, cfg, view)
             diff, same = compare(original, replayed, tolerance_deg)
         rows.append(ReplayRow(i, int(rec.get("step", 0)), name, original, replayed, diff,
                               same))
@@ -329,6 +349,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the model to replay with (default: the flight's)")
     p.add_argument("--calib", type=Path, default=None,
                    help="the calibration to replay with (default: the flight's)")
+    p.add_argument("--memory", type=Path, default=None, metavar="NPZ",
+                   help="the view memory to replay a flight homed by view with (default: the "
+                        "flight's)")
     p.add_argument("--run", type=int, default=-1,
                    help="which run of the log (1-based; -1: the last)")
     p.add_argument("--threads", type=int, default=None, help="inference threads (the flight's)")
@@ -347,7 +370,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = replay_log(args.log, args.frames, args.model, args.calib, run=args.run,
                             threads=args.threads, min_confidence=args.min_confidence,
-                            tolerance_deg=args.tolerance_deg)
+                            tolerance_deg=args.tolerance_deg, memory=args.memory)
     except (ReplayError, ValueError) as e:
         raise UsageError(str(e)) from None
     print(format_report(report, args.differences))

@@ -264,3 +264,36 @@ def test_replay_with_another_model_shows_where_it_differs(flight, kit, tmp_path:
     # a model for another calibration is refused, naming the field
     assert main(["replay", "--log", str(flight["log"]), "--model", str(kit["mismatch"])]) == 2
     assert "radius_inner is" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def view_flight(sitl, kit, tmp_path_factory) -> dict:
+    """A short flight homed by view (--memory from the world's spiral views), frames saved."""
+    from homing.deploy.memory_cli import run as memory_run
+    from homing.sitl.learning_flight import fly
+    from homing.sitl.patterns import spiral_offsets
+
+    tmp = tmp_path_factory.mktemp("view")
+    fly(build_world(WORLD, seed=SEED), tmp / "lf", spiral_offsets()[:40], size_px=SIZE)
+    memory = tmp / "memory.npz"
+    assert memory_run(argparse.Namespace(flight=tmp / "lf", out=memory, radius=None)) == 0
+    pilot = Pilot(sitl.peer_urls[1])
+    pilot.airborne()
+    log, frames = tmp / "homing.jsonl", tmp / "frames"
+    argv = [sys.executable, "-m", "homing.deploy.onboard",
+            *_base(sitl.peer_urls[0], sitl.camera_url, kit), "--memory", str(memory),
+            "--log", str(log), "--save-frames", str(frames), "--max-steps", "4",
+            "--min-confidence", "0"]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    pilot.v.set_mode("LOITER")
+    pilot.v.close()
+    return {"log": log, "code": proc.returncode, "err": proc.stderr, "records": read_log(log)}
+
+
+def test_replay_of_a_flight_homed_by_view_reproduces_it(view_flight) -> None:
+    start = view_flight["records"][0]
+    assert start["method"] == "view" and start["adaptive_step"] is True, view_flight["err"]
+    looks = [r for r in view_flight["records"] if r["event"] == "step" and "view" in r]
+    assert looks and all(r["view"]["nest_ratio"] > 0 for r in looks)
+    report = replay_log(view_flight["log"])
+    assert report.identical and report.summary["replayed"] >= len(looks)
