@@ -327,6 +327,10 @@ class CampaignSummary:
     success: list[bool]
     mean_final_error_m: float | None
     paper: dict[str, Any] = field(default_factory=dict)
+    # the onboard side's own verdict against the truth: it declared arrival and stopped within
+    # the success radius (home and it knows it), or declared it farther out (a false arrival)
+    arrived_home: int = 0
+    false_arrivals: int = 0
 
 
 def summarize(results: Sequence[dict[str, Any]], pattern: str) -> CampaignSummary:
@@ -336,13 +340,17 @@ def summarize(results: Sequence[dict[str, Any]], pattern: str) -> CampaignSummar
     finals = [o["final_distance_m"] if o else None for o in outcomes]
     ok_steps = [s for s in steps if s is not None]
     known = [f for f in finals if f is not None]
+    declared = [(r.get("onboard") or {}).get("onboard_outcome") == "arrived" and f is not None
+                for r, f in zip(results, finals, strict=True)]
+    home = [d and f <= SUCCESS_RADIUS_M for d, f in zip(declared, finals, strict=True)]
     return CampaignSummary(
         runs=len(results), successes=sum(success),
         failed_runs=sum(1 for r in results if r.get("status") != "done"),
         mean_steps=round(float(np.mean(ok_steps)), 2) if ok_steps else None,
         final_error_m=finals, steps=steps, success=success,
         mean_final_error_m=round(float(np.mean(known)), 3) if known else None,
-        paper=PAPER[pattern])
+        paper=PAPER[pattern], arrived_home=sum(home),
+        false_arrivals=sum(declared) - sum(home))
 
 
 def write_report(cfg: CampaignConfig, results: Sequence[dict[str, Any]],
@@ -380,6 +388,9 @@ def write_report(cfg: CampaignConfig, results: Sequence[dict[str, Any]],
         f"| ours | {summary.runs} | {summary.successes} | {ours_steps} | "
         f"{summary.mean_final_error_m} |",
         f"| paper | {paper['runs']} | {paper['successes']} | {paper_steps} | - |", "",
+        f"Arrival declared by the vehicle within {SUCCESS_RADIUS_M} m of the nest: "
+        f"{summary.arrived_home} of {summary.runs}; false arrivals (declared farther out): "
+        f"{summary.false_arrivals}.", "",
         "| run | start | home | steps to home | steps sent | final (m) | closest (m) | "
         "path (m) | onboard |",
         "|---|---|---|---|---|---|---|---|---|",

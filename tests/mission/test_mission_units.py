@@ -119,13 +119,16 @@ def test_mean_trajectory_per_start_pads_short_runs() -> None:
 
 
 def test_summary_counts_home_runs_and_mean_steps_over_them() -> None:
-    def run(success: bool, steps: int | None, final: float) -> dict:
+    def run(success: bool, steps: int | None, final: float, onboard: str = "arrived") -> dict:
         return {"status": "done", "outcome": {"success": success, "steps": steps,
-                                              "final_distance_m": final}}
+                                              "final_distance_m": final},
+                "onboard": {"onboard_outcome": onboard}}
 
-    results = [run(True, 30, 0.2), run(True, 37, 0.4), run(False, None, 2.5),
+    results = [run(True, 30, 0.2), run(True, 37, 0.4), run(False, None, 2.5, "max_steps"),
                {"status": "failed", "reason": "boom"}]
     s = summarize(results, "spiral")
+    # declared home at 0.2 m (right) and at 0.4 m (a false arrival, though it passed within)
+    assert (s.arrived_home, s.false_arrivals) == (1, 1)
     assert (s.runs, s.successes, s.failed_runs, s.mean_steps) == (4, 2, 1, 33.5)
     assert s.final_error_m == [0.2, 0.4, 2.5, None] and s.steps == [30, 37, None, None]
     assert s.mean_final_error_m == pytest.approx(1.033, abs=1e-3)
