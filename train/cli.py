@@ -20,6 +20,8 @@ EVAL = CommandTable(
         "table": Command("homing.train.eval_table", "the paper's table, averaged over seeds"),
         "flight": Command("homing.train.flight_report",
                           "the field kit's report of a flight log (homing.jsonl)"),
+        "closed-loop": Command("homing.train.closed_loop",
+                               "home from a ring of starts in the flight's world (no SITL)"),
         "reproduce": Command("homing.train.reproduce",
                              "the paper's experiments in one command"),
     },
