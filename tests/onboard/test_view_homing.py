@@ -194,3 +194,13 @@ def test_method_options(memory: ViewMemory, tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="made with calibration test-hash"):
         homing_method(_args(memory=path), LENS)
     assert SITL_METHODS == METHODS
+
+
+def test_memory_command_errors_name_the_input(tmp_path: Path, capsys) -> None:
+    from homing.deploy.onboard import main
+
+    assert main(["memory", str(tmp_path / "absent"), "--out", str(tmp_path / "m.npz")]) == 2
+    assert "absent: no such flight folder" in capsys.readouterr().err
+    assert main(["memory", str(tmp_path), "--out", str(tmp_path / "m.npz"),
+                 "--radius", "-1"]) == 2
+    assert "--radius must be > 0" in capsys.readouterr().err
