@@ -43,11 +43,16 @@ class ViewCalibration:
     views: int
 
 
-def calibrate(memory: ViewMemory, band_m: tuple[float, float] = (0.7, 1.3)) -> ViewCalibration:
+def calibrate(memory: ViewMemory, band_m: tuple[float, float] = (0.7, 1.3),
+              profile: DifferenceProfile | None = None) -> ViewCalibration:
+    """D1 from the views 0.7-1.3 m from the nest; a flight with none there (a coarse grid)
+    falls back to `profile` at 1 m (interpolated between its bins), views = 0."""
     nest = memory.nest_index()
     d = memory.distances_m
     use = (d >= band_m[0]) & (d <= band_m[1])
     if not use.any():
+        if profile is not None:
+            return ViewCalibration(float(profile.at(np.asarray(1.0))), 0)
         raise ViewMemoryError(f"view memory: no view {band_m[0]}-{band_m[1]} m from the nest "
                               f"to scale the nest difference by")
     _, diffs = best_turn(ridf(memory.codes[nest], memory.codes[use]))
@@ -160,8 +165,9 @@ class ViewHoming:
         if len(anchors) < 3:
             raise ViewMemoryError(f"view memory: {len(anchors)} views within "
                                   f"{cfg.anchor_radius_m} m of the nest; localising needs 3")
-        return cls(memory, calibrate(memory), anchors,
-                   difference_profile(memory, anchors=anchors), cfg, adaptive_step)
+        profile = difference_profile(memory, anchors=anchors)
+        return cls(memory, calibrate(memory, profile=profile), anchors, profile, cfg,
+                   adaptive_step)
 
 
 @dataclass(frozen=True)

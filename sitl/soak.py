@@ -40,7 +40,13 @@ from homing.deploy.formats.learning_flight import FlightError, read_flight
 from homing.deploy.formats.truth import read_truth
 from homing.sitl.fault_schedule import KINDS, random_schedule
 from homing.sitl.gcs_driver import GcsDriver, GcsError
-from homing.sitl.mission import SUCCESS_RADIUS_M, truth_track, write_json
+from homing.sitl.mission import (
+    SUCCESS_RADIUS_M,
+    build_memory,
+    method_args,
+    truth_track,
+    write_json,
+)
 from homing.sitl.mission_tools import ToolError, ToolProcess, run_tool
 from homing.sitl.process import SitlError, SitlProcess
 from homing.sitl.world import KINDS as WORLD_KINDS
@@ -110,6 +116,15 @@ def small_model(cfg: SoakConfig) -> Path:
     for name, args in steps:
         run_tool(name, args, folder / f"{name}.log", timeout_s=1800)
     return model
+
+
+def soak_memory(cfg: SoakConfig) -> Path | None:
+    """The small model's learning flight as a view memory (homing by view), or None with a
+    given --model (no flight: the network alone)."""
+    flight = cfg.out / "model" / "flight"
+    if cfg.model is not None or not (flight / "poses.csv").exists():
+        return None
+    return build_memory(flight, cfg.out / "model" / "memory.npz")
 
 
 # --- one mission ----------------------------------------------------------------------------------
@@ -208,10 +223,12 @@ def _homing(cfg: SoakConfig, sitl: SitlProcess, model: Path, folder: Path, p: Mi
     recorder = ToolProcess("homing-onboard", [
         "record", "--mavlink", sitl.peer_urls[RECORDER], "--camera", sitl.camera_url,
         "--calib", folder / "calib.yaml", "--out", recording], folder / "recorder.log")
+    memory = soak_memory(cfg)
     onboard = ToolProcess("homing-onboard", [
         "--mavlink", sitl.peer_urls[ONBOARD], "--camera", sitl.camera_url, "--model", model,
         "--calib", folder / "calib.yaml", "--log", log, "--max-steps", str(cfg.max_steps),
-        "--settle-timeout", "4"], folder / "onboard.log")
+        "--settle-timeout", "4", *method_args("view" if memory else "network", memory)],
+        folder / "onboard.log")
     t_start = time.monotonic()
     budget_s = 60.0 + 12.0 * cfg.max_steps
     killed = False
@@ -296,6 +313,7 @@ def table(summary: dict[str, Any]) -> str:
 def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     cfg.out.mkdir(parents=True, exist_ok=True)
     model = small_model(cfg)
+    soak_memory(cfg)   # built once, before the first mission
     results = []
     for i in range(cfg.missions):
         r = run_mission(cfg, model, i)

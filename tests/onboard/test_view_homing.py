@@ -204,3 +204,21 @@ def test_memory_command_errors_name_the_input(tmp_path: Path, capsys) -> None:
     assert main(["memory", str(tmp_path), "--out", str(tmp_path / "m.npz"),
                  "--radius", "-1"]) == 2
     assert "--radius must be > 0" in capsys.readouterr().err
+
+
+def test_a_coarse_grid_scales_by_its_difference_profile() -> None:
+    """No view 0.7-1.3 m from the nest (a 1.5 m grid): D1 is the pairs' profile at 1 m."""
+    rng = np.random.default_rng(5)
+    axis = np.arange(-2, 3) * 1.5
+    offsets = np.array([(n, e) for n in axis for e in axis], dtype=np.float64)
+    base = rng.normal(size=(40, 360)).astype(np.float32)
+    # codes that drift away from the nest's with distance (a smooth field of views)
+    codes = np.stack([base + 0.3 * float(np.hypot(*o)) * rng.normal(size=(40, 360))
+                      for o in offsets]).astype(np.float32)
+    memory = ViewMemory(codes, offsets, np.zeros(len(offsets)), "h")
+    with pytest.raises(ViewMemoryError, match="no view 0.7-1.3 m from the nest"):
+        calibrate(memory)
+    view = ViewHoming.from_memory(memory)
+    assert view.calibration.views == 0
+    assert view.calibration.d1 == pytest.approx(float(view.profile.at(np.asarray(1.0))))
+    assert view.calibration.d1 > 0
