@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError
-from homing.deploy.ridf import best_turn, ridf, view_code
+from homing.deploy.ridf import References, best_turn, references, ridf, view_code
 from homing.deploy.view_memory import best_match, nest_difference
 
 
@@ -104,13 +104,14 @@ def difference_profile(memory: ViewMemory, max_r_m: float = 2.0, bin_m: float = 
 
 
 def localise(code: NDArray, memory: ViewMemory, anchors: NDArray, profile: DifferenceProfile,
-             search_m: float = 1.5, coarse_m: float = 0.1, fine_m: float = 0.02
-             ) -> tuple[NDArray[np.float64], float]:
+             search_m: float = 1.5, coarse_m: float = 0.1, fine_m: float = 0.02,
+             anchor_refs: References | None = None) -> tuple[NDArray[np.float64], float]:
     """Where the look was taken, relative to the nest (north, east): the point whose
     distances to the anchor views best explain the look's differences to them, through the
     profile plus one offset per look (a changed light or a noisier camera raises them all).
     A coarse grid over +-search_m, then a fine one around its best point; (point, rms)."""
-    _, diffs = best_turn(ridf(code, memory.codes[anchors]))
+    _, diffs = best_turn(ridf(code, memory.codes[anchors] if anchor_refs is None
+                              else anchor_refs))
     off = memory.offsets_ne_m[anchors]
 
     def best(centre: NDArray, half_m: float, step_m: float) -> tuple[NDArray, float]:
@@ -156,6 +157,16 @@ class ViewHoming:
     profile: DifferenceProfile
     config: RefineConfig = field(default_factory=lambda: RefineConfig())
     adaptive_step: bool = True     # False: the fixed --step-m far from home
+    # the codes prepared once (every look compares with them)
+    refs: References = field(init=False, repr=False)
+    nest_ref: References = field(init=False, repr=False)
+    anchor_refs: References = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        refs = references(self.memory.codes)
+        object.__setattr__(self, "refs", refs)
+        object.__setattr__(self, "nest_ref", refs.take(np.array([self.memory.nest_index()])))
+        object.__setattr__(self, "anchor_refs", refs.take(self.anchors))
 
     @classmethod
     def from_memory(cls, memory: ViewMemory, config: RefineConfig | None = None,
@@ -187,14 +198,15 @@ def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, fl
     estimate); a step starts at `origin_ne` (decisions.step_origin's choice; None: here)."""
     cfg = view.config
     code = view_code(panorama)
-    ratio = nest_difference(code, view.memory) / view.calibration.d1
+    ratio = nest_difference(code, view.memory, view.nest_ref) / view.calibration.d1
     start = np.asarray(here_ne if origin_ne is None else origin_ne, dtype=np.float64)
     evidence: dict[str, float] = {"nest_ratio": round(ratio, 4)}
     if ratio <= cfg.arrive_ratio:
         return ViewDecision(True, gaze_yaw_rad, (float(here_ne[0]), float(here_ne[1])),
                             "arrived", ratio, evidence)
     if ratio <= cfg.near_ratio:
-        est, rms = localise(code, view.memory, view.anchors, view.profile)
+        est, rms = localise(code, view.memory, view.anchors, view.profile,
+                            anchor_refs=view.anchor_refs)
         dist = float(np.hypot(*est))
         evidence.update(nest_offset_n_m=round(float(est[0]), 3),
                         nest_offset_e_m=round(float(est[1]), 3), localise_rms=round(rms, 4))
@@ -206,7 +218,7 @@ def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, fl
     else:
         yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
         if view.adaptive_step:
-            far = best_match(code, view.memory).distance_m
+            far = best_match(code, view.memory, view.refs).distance_m
             evidence["match_distance_m"] = round(far, 3)
             length = float(np.clip(cfg.far_fraction * far, step_m, cfg.max_far_step_m))
     target = start + length * np.array([math.cos(yaw), math.sin(yaw)])

@@ -17,6 +17,7 @@ gaze_yaw = reference_gaze_yaw - d.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Final
 
 import cv2
@@ -48,21 +49,47 @@ def normalise_code(code: NDArray) -> NDArray[np.float32]:
     return (c / sd if sd > 1e-6 else c).astype(np.float32)
 
 
-def ridf(code: NDArray, refs: NDArray) -> NDArray[np.float32]:
-    """(M, 360) RMS differences of `code` turned d degrees clockwise against each of `refs`
-    ((M, rows, 360), or one (rows, 360) reference -> (1, 360)), by FFT cross-correlation
-    along the azimuth: |a - roll(b)|^2 = |a|^2 + |b|^2 - 2 corr."""
-    a = np.asarray(code, dtype=np.float32)
+@dataclass(frozen=True)
+class References:
+    """Reference codes prepared once for many `ridf` calls: their conjugate spectra along the
+    azimuth and their energies (a view memory's codes are compared with every look)."""
+
+    shape: tuple[int, int]                 # (rows, 360) of one code
+    spectra: NDArray[np.complex64]         # (M, rows, 181)
+    energy: NDArray[np.float64]            # (M,) sum of squares
+
+    def __len__(self) -> int:
+        return len(self.spectra)
+
+    def take(self, index: NDArray) -> References:
+        return References(self.shape, self.spectra[index], self.energy[index])
+
+
+def references(refs: NDArray) -> References:
     r = np.asarray(refs, dtype=np.float32)
     if r.ndim == 2:
         r = r[None]
-    if a.ndim != 2 or r.shape[1:] != a.shape:
-        raise ValueError(f"ridf: code {a.shape} and references {r.shape} differ in shape")
+    if r.ndim != 3:
+        raise ValueError(f"ridf: references of shape {r.shape}, expected (M, rows, cols)")
+    return References((r.shape[1], r.shape[2]),
+                      np.conj(np.fft.rfft(r, axis=-1)).astype(np.complex64),
+                      np.square(r, dtype=np.float64).sum(axis=(1, 2)))
+
+
+def ridf(code: NDArray, refs: NDArray | References) -> NDArray[np.float32]:
+    """(M, 360) RMS differences of `code` turned d degrees clockwise against each of `refs`
+    ((M, rows, 360), one (rows, 360) reference -> (1, 360), or prepared `References`), by FFT
+    cross-correlation along the azimuth: |a - roll(b)|^2 = |a|^2 + |b|^2 - 2 corr."""
+    a = np.asarray(code, dtype=np.float32)
+    prepared = refs if isinstance(refs, References) else references(refs)
+    if a.ndim != 2 or prepared.shape != a.shape:
+        raise ValueError(f"ridf: code {a.shape} and references {prepared.shape} differ in "
+                         f"shape")
     # corr[m, d] = sum_{row, c} a[row, c + d] * r[m, row, c]: the code turned d clockwise
     # (np.roll(a, -d)) against the reference.
-    spec = np.fft.rfft(a, axis=-1)[None] * np.conj(np.fft.rfft(r, axis=-1))
-    corr = np.fft.irfft(spec.sum(axis=1), n=a.shape[-1], axis=-1)
-    sq = float(np.square(a).sum()) + np.square(r).sum(axis=(1, 2))[:, None] - 2.0 * corr
+    spec = (prepared.spectra * np.fft.rfft(a, axis=-1).astype(np.complex64)).sum(axis=1)
+    corr = np.fft.irfft(spec, n=a.shape[-1], axis=-1)
+    sq = float(np.square(a, dtype=np.float64).sum()) + prepared.energy[:, None] - 2.0 * corr
     return np.sqrt(np.maximum(sq, 0.0) / a.size).astype(np.float32)
 
 

@@ -22,7 +22,7 @@ from homing.deploy import conventions as cv
 from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.learning_flight import Flight
 from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError
-from homing.deploy.ridf import best_turn, ridf, view_code
+from homing.deploy.ridf import References, best_turn, ridf, view_code
 from homing.deploy.unwarp import Unwarper
 
 
@@ -58,9 +58,10 @@ class Match:
     distance_m: float        # the stored view's distance from the nest
 
 
-def best_match(code: NDArray, memory: ViewMemory) -> Match:
-    """Perfect memory: the rotation-invariant best match over all stored views."""
-    turns, diffs = best_turn(ridf(code, memory.codes))
+def best_match(code: NDArray, memory: ViewMemory, refs: References | None = None) -> Match:
+    """Perfect memory: the rotation-invariant best match over all stored views (`refs`: the
+    memory's codes prepared once, ridf.references(memory.codes))."""
+    turns, diffs = best_turn(ridf(code, memory.codes if refs is None else refs))
     i = int(np.argmin(diffs))
     return match_of(memory, i, float(turns[i]), float(diffs[i]))
 
@@ -74,9 +75,11 @@ def match_of(memory: ViewMemory, i: int, turn_deg: float, difference: float) -> 
     return Match(i, turn_deg, difference, rel, float(np.hypot(off[0], off[1])))
 
 
-def nest_difference(code: NDArray, memory: ViewMemory) -> float:
-    """The RIDF minimum against the view taken at the nest."""
-    _, diff = best_turn(ridf(code, memory.codes[memory.nest_index()]))
+def nest_difference(code: NDArray, memory: ViewMemory, nest_ref: References | None = None
+                    ) -> float:
+    """The RIDF minimum against the view taken at the nest (`nest_ref`: prepared once)."""
+    _, diff = best_turn(ridf(code, memory.codes[memory.nest_index()] if nest_ref is None
+                             else nest_ref))
     return float(diff[0])
 
 
