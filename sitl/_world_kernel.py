@@ -39,7 +39,8 @@ C_E, C_N, C_RADIUS2, C_DETAIL = range(4)
 DETAIL_M = 70.0
 # sky parameter vector
 (S_SUN_E, S_SUN_N, S_SUN_U, S_SUN_AZ, S_SUN_EL, S_EXPOSURE, S_COVER, S_HAZE_M,
- S_CLOUD_H_M, S_CLOUD_TILE_M) = range(10)
+ S_CLOUD_H_M, S_CLOUD_TILE_M, S_DIRECT, S_AMBIENT, S_GLOW, S_GRAY) = range(14)
+S_LENGTH = 14  # S_DIRECT..S_GRAY: the conditions' sky kind (1, 1, 1, 0 = a clear sky)
 
 MACRO_SCALE = 2.0 / 255.0  # the ground map is uint8: 0..255 -> 0..2 (lit colours exceed 1)
 HORIZON_RGB = (0.80, 0.85, 0.90)
@@ -443,14 +444,25 @@ def _sky(el, sin_el, cos_el, az, sky, clouds, out3):
         shade = 0.85 + 0.15 * c
         for i in range(3):
             out3[i] += (CLOUD_RGB[i] * shade - out3[i]) * dens
+    gray = sky[S_GRAY]
+    if gray > 0.0:  # a hazy or overcast sky loses its blue
+        lum = 0.3 * out3[0] + 0.59 * out3[1] + 0.11 * out3[2]
+        for i in range(3):
+            out3[i] += (1.08 * lum - out3[i]) * gray
+    glow_k = sky[S_GLOW]
+    if glow_k <= 0.0:  # overcast: no sun disc, no glow
+        return
     cos_ang = sin_el * math.sin(sun_el) + cos_el * math.cos(sun_el) * math.cos(az - sun_az)
     ang = math.acos(min(max(cos_ang, -1.0), 1.0))
-    glow = 0.55 * math.exp(-ang / 0.06) + 0.18 * math.exp(-ang / 0.45)
+    if glow_k == 1.0:
+        glow = 0.55 * math.exp(-ang / 0.06) + 0.18 * math.exp(-ang / 0.45)
+    else:  # haze: a dimmer sun in a wider glow
+        glow = glow_k * (0.45 * math.exp(-ang / 0.1) + 0.3 * math.exp(-ang / 0.6))
     for i in range(3):
         out3[i] += glow * (1.0, 0.93, 0.75)[i]
     if ang < 0.0095:  # the sun's disc (0.55 degree across)
         for i in range(3):
-            out3[i] = 3.0
+            out3[i] = 3.0 if glow_k == 1.0 else 1.0 + 2.0 * glow_k
 
 
 def cull_table(prims):
@@ -514,6 +526,8 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
     sun_e, sun_n, sun_u = sky[S_SUN_E], sky[S_SUN_N], sky[S_SUN_U]
     exposure = sky[S_EXPOSURE]
     haze_m = sky[S_HAZE_M]
+    direct, ambient = sky[S_DIRECT], sky[S_AMBIENT]
+    plain = direct == 1.0 and ambient == 1.0  # a clear sky: today's expressions, bit for bit
     for c in range(az.shape[0]):
         de = math.sin(az[c])
         dn = math.cos(az[c])
@@ -570,7 +584,11 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
                         ang = math.atan2(ly, lx) + prims[p, P_NOISE]
                         lod = log_t + lod_pix + lod_bark
                         tex = bark[_mip(bark_side, bark_lv, ang * rad / 1.2, z / 4.0, lod)]
-                        light = 0.3 + 1.0 * lam + 0.1 * max(-nx * de - ny * dn, 0.0)
+                        if plain:
+                            light = 0.3 + 1.0 * lam + 0.1 * max(-nx * de - ny * dn, 0.0)
+                        else:
+                            light = (ambient * (0.3 + 0.1 * max(-nx * de - ny * dn, 0.0))
+                                     + direct * lam)
                         for i in range(3):
                             rgb[i] = prim_rgb[p, i] * light * (0.55 + 0.9 * tex)
                     else:
@@ -605,9 +623,15 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
                         if kind == FOLIAGE:
                             lam = max(nx * sun_e + ny * sun_n + nz * sun_u, 0.0)
                             # sky light from above, some bounced from the ground below
-                            light = (0.30 + 0.12 * nz + 1.0 * lam) * (0.55 + 0.45 * clump_n)
+                            if plain:
+                                light = (0.30 + 0.12 * nz + 1.0 * lam) * (0.55 + 0.45 * clump_n)
+                            else:
+                                light = ((ambient * (0.30 + 0.12 * nz) + direct * lam)
+                                         * (0.55 + 0.45 * clump_n))
                         else:  # the inside of a crown, seen through a gap or from within
                             light = 0.24 + 0.14 * clump_n
+                            if not plain:
+                                light *= ambient
                         var = 0.55 + 0.9 * leaf
                         for i in range(3):
                             rgb[i] = prim_rgb[p, i] * light * var

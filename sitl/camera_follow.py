@@ -26,6 +26,7 @@ SIGTERM or SIGINT stops it (exit 0); a bad option exits 2.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -40,6 +41,7 @@ from homing.deploy.conventions import enu_from_ned
 from homing.deploy.formats.calib import save_calibration
 from homing.deploy.lens import LensError
 from homing.sitl.camera_server import CameraServer, FrameUnavailable
+from homing.sitl.conditions import load_conditions
 from homing.sitl.pose_follow import FollowedPose, PoseTracker, PoseUnavailable
 from homing.sitl.run import (
     MIN_CAMERA_HEIGHT_M,
@@ -181,6 +183,8 @@ def make_frame_function(renderer: Any, tracker: PoseTracker, origin_enu_m: tuple
     from homing.sitl.render import CameraPose
 
     ground0 = float(terrain(*origin_enu_m))  # the EKF origin is on the ground where it booted
+    count = itertools.count()  # seeds the conditions' noise; the time since start, the wind
+    t0 = time.monotonic()
 
     def frame() -> tuple[Any, float]:
         t_start = time.monotonic()
@@ -198,7 +202,8 @@ def make_frame_function(renderer: Any, tracker: PoseTracker, origin_enu_m: tuple
         d_east, d_north = enu_from_ned([pose.north_m, pose.east_m])
         east, north = origin_enu_m[0] + float(d_east), origin_enu_m[1] + float(d_north)
         height = max(MIN_CAMERA_HEIGHT_M, ground0 - pose.down_m - float(terrain(east, north)))
-        image = renderer.raw(CameraPose(east, north, pose.yaw_rad, height))
+        image = renderer.raw(CameraPose(east, north, pose.yaw_rad, height),
+                             frame_index=next(count), time_s=t_capture - t0)
         stats.served(pose)
         return image, t_capture
 
@@ -231,7 +236,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.calib_out:
         save_calibration(lens, args.calib_out,
                          extra={"source": "homing-sitl camera --follow (simulated)"})
-    renderer = Renderer(world, lens)
+    renderer = Renderer(world, lens, conditions=load_conditions(args.conditions))
     renderer.raw(CameraPose(*origin, 0.0))  # compiles the kernel (or loads it) before "ready"
     tracker = PoseTracker(args.system_id, use_truth=not args.estimate_only)
     stats = FrameStats(sys.stderr)

@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.truth import read_truth
+from homing.sitl.conditions import load_conditions
 from homing.sitl.gcs_driver import GcsDriver, NedTarget
 from homing.sitl.mission import (
     ALTITUDE_M,
@@ -49,6 +50,7 @@ from homing.sitl.mission import (
     MissionConfig,
     Progress,
     add_mission_arguments,
+    conditions_pair,
     homing_outcome,
     pattern_offsets_ne,
     start_sitl,
@@ -87,6 +89,8 @@ class CampaignConfig:
     address: str | None = None
     grid_size_m: float = 10.0
     grid_spacing_m: float = 1.0
+    learning_conditions: str = "clear"   # the rendered learning flight (sitl/conditions.py)
+    homing_conditions: str = "clear"     # the homing runs' camera stream
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()
 
@@ -112,7 +116,9 @@ class CampaignConfig:
                              drift=self.drift, preset=self.preset, int8=self.int8,
                              max_steps=self.max_steps, camera_size=self.camera_size,
                              camera_fps=self.camera_fps, quiet=self.quiet,
-                             onboard_args=self.onboard_args)
+                             onboard_args=self.onboard_args,
+                             learning_conditions=self.learning_conditions,
+                             homing_conditions=self.homing_conditions)
 
 
 def starting_points_ne(count: int, radius_m: float) -> NDArray[np.float64]:
@@ -175,7 +181,9 @@ def render_learning_flight(cfg: CampaignConfig, out: Path) -> Path:
     offsets = (pattern_offsets_ne("spiral") if cfg.pattern == "spiral" else
                pattern_offsets_ne("grid"))
     fly(build_world(cfg.world, cfg.seed), out, offsets, size_px=cfg.camera_size,
-        extra_vehicle={"pattern": cfg.pattern})
+        extra_vehicle={"pattern": cfg.pattern},
+        conditions=None if cfg.learning_conditions == "clear"
+        else load_conditions(cfg.learning_conditions))
     return out
 
 
@@ -216,7 +224,8 @@ def home_from(spec: RunSpec, model: Path, say: Callable[[str], None]) -> dict[st
 
     world = build_world(cfg.world, cfg.seed)
     nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
-    with start_sitl(spec.folder, mission, drift=cfg.drift) as sitl:
+    with start_sitl(spec.folder, mission, drift=cfg.drift,
+                    conditions=cfg.homing_conditions) as sitl:
         with GcsDriver.connect(sitl.peer_urls[0], 30.0) as gcs:
             gcs.guided_takeoff(ALTITUDE_M)
             start = NedTarget(spec.start_ne_m[0], spec.start_ne_m[1], -ALTITUDE_M, spec.yaw_rad)
@@ -459,7 +468,9 @@ def run(args: argparse.Namespace) -> int:
             shared_network=args.shared_network or args.model is not None, model=args.model,
             train_seed=args.train_seed, max_steps=args.max_steps, camera_size=args.camera_size,
             camera_fps=args.camera_fps, drift=args.drift, jobs=args.jobs,
-            executor=args.executor, address=args.address, quiet=args.quiet)
+            executor=args.executor, address=args.address, quiet=args.quiet,
+            learning_conditions=conditions_pair(args)[0],
+            homing_conditions=conditions_pair(args)[1])
     except ValueError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2

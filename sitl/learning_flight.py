@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.learning_flight import FlightError, FlightMeta, FlightPose, FlightWriter
+from homing.sitl.conditions import Conditions, add_conditions_argument, load_conditions
 from homing.sitl.patterns import grid_offsets, spiral_offsets
 from homing.sitl.render import DEFAULT_HEIGHT_M, CameraPose, Renderer, default_lens
 from homing.sitl.world import KINDS, World, WorldError, build_world
@@ -80,6 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=float, default=DEFAULT_HEIGHT_M, metavar="M",
                    help=f"camera height above the terrain (default {DEFAULT_HEIGHT_M})")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_conditions_argument(p)
 
 
 def pattern_offsets(pattern: str, spacing_m: float, grid_size_m: float) -> NDArray[np.float64]:
@@ -108,8 +110,10 @@ def timestamps_s(offsets: NDArray[np.float64]) -> NDArray[np.float64]:
 def fly(world: World, out: Path, offsets_ne: NDArray[np.float64], *, size_px: int = 1080,
         yaw: str | float = "north", mount_yaw_deg: float = 0.0,
         nest_ned_m: tuple[float, float] = (0.0, 0.0), height_m: float = DEFAULT_HEIGHT_M,
-        progress: bool = False, extra_vehicle: dict | None = None) -> int:
-    """Render and write a learning flight at nest + offsets; returns the number of frames."""
+        progress: bool = False, extra_vehicle: dict | None = None,
+        conditions: Conditions | None = None) -> int:
+    """Render and write a learning flight at nest + offsets under `conditions` (default
+    clear); returns the number of frames. Other conditions are recorded in meta.json."""
     lens = default_lens(size_px).with_changes(yaw_offset_deg=float(mount_yaw_deg))
     nest_enu = np.asarray(world.nest_enu_m, dtype=np.float64)
     origin_enu = nest_enu - cv.enu_from_ned(np.asarray(nest_ned_m, dtype=np.float64))
@@ -119,17 +123,18 @@ def fly(world: World, out: Path, offsets_ne: NDArray[np.float64], *, size_px: in
     ground0 = float(world.terrain_height_m(*origin_enu))
     meta = FlightMeta(
         lens=lens, nest_ned_m=(float(nest_ned_m[0]), float(nest_ned_m[1])),
-        camera={"model": "simulated Kogeto-Dot-style lens", "size_px": [size_px, size_px]},
+        camera={"model": "simulated Kogeto-Dot-style lens", "size_px": [size_px, size_px],
+                **({"conditions": conditions.to_dict()} if conditions is not None else {})},
         vehicle={"type": "sitl", "height_above_terrain_m": height_m, **(extra_vehicle or {})},
         origin_enu_m=(float(origin_enu[0]), float(origin_enu[1])), world=world.to_dict(),
     )
-    renderer = Renderer(world, lens)
+    renderer = Renderer(world, lens, conditions=conditions)
     t0 = time.perf_counter()
     with FlightWriter(out, meta) as writer:
         for i, ((east, north), yaw_rad, t_s) in enumerate(
                 zip(positions_enu, yaws, times, strict=True)):
             pose = CameraPose(float(east), float(north), float(yaw_rad), height_m)
-            frame = renderer.raw(pose)
+            frame = renderer.raw(pose, frame_index=i, time_s=float(t_s))
             ned = cv.ned_from_enu(np.array([east, north]) - origin_enu)
             down = -(renderer.camera_height_m(pose) - ground0)
             writer.append(frame, FlightPose(float(t_s), float(ned[0]), float(ned[1]), down,
@@ -155,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         n = fly(world, args.out, offsets, size_px=args.size, yaw=args.yaw,
                 mount_yaw_deg=args.mount_yaw_deg, nest_ned_m=args.nest_ned,
                 height_m=args.height, progress=not args.quiet,
+                conditions=None if args.conditions == "clear"
+                else load_conditions(args.conditions),
                 extra_vehicle={"pattern": args.pattern,
                                **({"spacing_m": args.spacing, "grid_size_m": args.grid_size}
                                   if args.pattern == "grid" else {})})

@@ -41,6 +41,7 @@ from homing.deploy.formats.calib import calibration_hash, load_calibration
 from homing.deploy.formats.homing_log import read_log
 from homing.deploy.formats.learning_flight import FlightMeta, FlightPose, FlightWriter, read_flight
 from homing.deploy.formats.truth import TruthRecord, read_truth
+from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument, conditions_spec
 from homing.sitl.gcs_driver import GcsDriver, GcsError, NedTarget
 from homing.sitl.mission_tools import ToolError, ToolProcess, run_tool
 from homing.sitl.patterns import grid_offsets, spiral_offsets
@@ -86,6 +87,8 @@ class MissionConfig:
     altitude_m: float = ALTITUDE_M
     keep_recording: bool = False
     learning_speed_mps: float = 0.8        # 0: hover at each point (a summary.json key)
+    learning_conditions: str = "clear"     # a preset or a file (sitl/conditions.py)
+    homing_conditions: str = "clear"
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()     # passed through to homing-onboard
 
@@ -178,12 +181,14 @@ def _json_default(value: Any) -> Any:
 @contextmanager
 def start_sitl(folder: Path, cfg: MissionConfig, *, drift: str, start_enu_m: tuple[float, float]
             | None = None, yaw_deg: float = 0.0, world_file: Path | None = None,
-            peers: int = 2) -> Iterator[SitlProcess]:
+            peers: int = 2, conditions: str = "clear") -> Iterator[SitlProcess]:
     """`homing-sitl run` with MAVLink peers (ground station, onboard tool, ...), the truth
-    file and the calibration in `folder`; its stderr is kept in folder/sitl.log."""
+    file and the calibration in `folder`, its camera under `conditions`; its stderr is kept
+    in folder/sitl.log."""
     folder.mkdir(parents=True, exist_ok=True)
     sitl = SitlProcess("--truth", str(folder / "truth.jsonl"), "--calib-out",
                        str(folder / "calib.yaml"), "--drift", drift,
+                       *(["--conditions", conditions] if conditions != "clear" else []),
                        world=str(world_file) if world_file else cfg.world, seed=cfg.seed,
                        start=start_enu_m, yaw_deg=yaw_deg, peers=peers,
                        camera_size=cfg.camera_size, camera_fps=cfg.camera_fps, truth=False,
@@ -339,7 +344,7 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
     offsets = pattern_offsets_ne(cfg.pattern)
     nest = tuple(float(v) for v in world.nest_enu_m)
     say(f"starting the vehicle at the nest {nest} ({cfg.world}, seed {cfg.seed})")
-    with start_sitl(folder, cfg, drift="none") as sitl:
+    with start_sitl(folder, cfg, drift="none", conditions=cfg.learning_conditions) as sitl:
         recorder = ToolProcess("homing-onboard", [
             "record", "--mavlink", sitl.peer_urls[1], "--camera", sitl.camera_url,
             "--calib", folder / "calib.yaml", "--out", folder / "recorded", "--nest", "0,0",
@@ -520,7 +525,8 @@ def stage_homing(cfg: MissionConfig, world: World, model: Path, learning: dict[s
     nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
     with ExitStack() as stack:
         with say.stage_of(STAGES[2], times):
-            sitl = stack.enter_context(start_sitl(folder, cfg, drift=cfg.drift))
+            sitl = stack.enter_context(start_sitl(folder, cfg, drift=cfg.drift,
+                                                  conditions=cfg.homing_conditions))
             calib = folder / "calib.yaml"
             if calibration_hash(load_calibration(calib)) != learning["calibration_hash"]:
                 raise ValueError(f"{calib}: the vehicle's camera calibration differs from the "
@@ -643,6 +649,19 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="odometry drift of the homing flight (homing-sitl run --drift; paper)")
     p.add_argument("--train-seed", type=int, default=0, help="homing-train --seed (0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    c = p.add_argument_group("field conditions (docs/world.md)")
+    add_conditions_argument(c, help="the conditions of both the learning flight and the "
+                            f"homing: {CONDITIONS_HELP}")
+    for flag, what in (("--learning-conditions", "the learning flight"),
+                       ("--homing-conditions", "the homing camera stream")):
+        c.add_argument(flag, type=conditions_spec, default=None, metavar="NAME|FILE",
+                       help=f"the conditions of {what} (default: --conditions)")
+
+
+def conditions_pair(args: argparse.Namespace) -> tuple[str, str]:
+    """(learning, homing) conditions: each its own option, else --conditions."""
+    return (args.learning_conditions or args.conditions,
+            args.homing_conditions or args.conditions)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -671,7 +690,8 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         preset=args.preset, int8=args.int8, train_seed=args.train_seed,
         max_steps=args.max_steps, camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
-        learning_speed_mps=args.learning_speed, quiet=args.quiet)
+        learning_speed_mps=args.learning_speed, quiet=args.quiet,
+        learning_conditions=conditions_pair(args)[0], homing_conditions=conditions_pair(args)[1])
 
 
 def print_outcome(summary: dict[str, Any], out: Path) -> None:

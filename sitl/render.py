@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Final
 
 import cv2
@@ -26,8 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS, gaze_yaw_rad
-from homing.deploy.lens import LensModel
+from homing.deploy.lens import LensError, LensModel
 from homing.sitl import _world_kernel as kernel
+from homing.sitl.conditions import Conditions, ConditionsError, Lighting, WindSpec
 from homing.sitl.textures import SceneTextures, build_textures
 from homing.sitl.world import World
 
@@ -75,7 +77,10 @@ class CameraEffects:
 
     noise_sigma: Gaussian sensor noise, gray levels (std); vignetting: fraction of light lost
     at the outer rim (cos^4-like falloff from the centre); exposure: gain on the whole frame;
-    flare: strength of a glare blob at the sun and a ghost mirrored through the centre.
+    flare: strength of a glare blob at the sun and a ghost mirrored through the centre;
+    auto_gain: scale the frame so that the mirror's mean gray is target_gray (within
+    1/max_gain..max_gain), as a camera's auto-exposure; jpeg_quality: one JPEG round trip
+    (0 = none). Applied in a camera's order: optics, gain, noise, quantisation, compression.
     """
 
     noise_sigma: float = 0.0
@@ -83,29 +88,75 @@ class CameraEffects:
     exposure: float = 1.0
     flare: float = 0.0
     seed: int = 0
+    auto_gain: bool = False
+    target_gray: float = 60.0
+    max_gain: float = 4.0
+    jpeg_quality: int = 0
 
     def __post_init__(self) -> None:
         if self.noise_sigma < 0 or not 0 <= self.vignetting < 1 or self.exposure <= 0 \
-                or self.flare < 0:
+                or self.flare < 0 or not 0 <= self.jpeg_quality <= 100 or self.max_gain < 1:
             raise ValueError(f"CameraEffects out of range: {self}")
 
     @property
     def is_identity(self) -> bool:
         return (self.noise_sigma == 0 and self.vignetting == 0 and self.exposure == 1
-                and self.flare == 0)
+                and self.flare == 0 and not self.auto_gain and self.jpeg_quality == 0)
+
+    @classmethod
+    def of(cls, conditions: Conditions) -> CameraEffects:
+        """The sensor part of `conditions` (exposure.gain is in the scene's light already)."""
+        s, e = conditions.sensor, conditions.exposure
+        return cls(noise_sigma=s.noise_sigma, vignetting=s.vignetting, seed=conditions.seed,
+                   auto_gain=e.auto_gain, target_gray=e.target_gray, max_gain=e.max_gain,
+                   jpeg_quality=s.jpeg_quality)
+
+
+@lru_cache(maxsize=8)
+def _radius_map(h: int, w: int, cx: float, cy: float, r_out: float) -> NDArray[np.float32]:
+    """Each pixel's distance from the lens centre over the outer radius (read-only)."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(xx - np.float32(cx), yy - np.float32(cy)) / np.float32(r_out)
+    r.flags.writeable = False
+    return r
+
+
+@lru_cache(maxsize=8)
+def _gain_map(h: int, w: int, cx: float, cy: float, r_out: float, exposure: float,
+              vignetting: float) -> NDArray[np.float32]:
+    """(h, w, 1) exposure times the vignetting falloff (read-only)."""
+    r = _radius_map(h, w, cx, cy, r_out)
+    g = np.float32(exposure) * (1.0 - np.float32(vignetting) * np.clip(r, 0, 1.2) ** 4)
+    g = np.ascontiguousarray(g[..., None], dtype=np.float32)
+    g.flags.writeable = False
+    return g
+
+
+NOISE_BANK_PAD: Final = 64  # a frame's noise is a window of a bank this much larger
+
+
+@lru_cache(maxsize=4)
+def _noise_bank(h: int, w3: int, seed: int) -> NDArray[np.float32]:
+    """Unit Gaussian noise, (h + pad, w3 + pad), drawn once per (size, seed): each frame reads
+    a window at a seeded offset (cheap, unlike ~4 M fresh normals a frame; windows at
+    different offsets are independent per pixel within a frame)."""
+    rng = np.random.default_rng([seed, 0x0153])
+    bank = rng.standard_normal((h + NOISE_BANK_PAD, w3 + NOISE_BANK_PAD), dtype=np.float32)
+    bank.flags.writeable = False
+    return bank
 
 
 def apply_effects(frame: NDArray[np.uint8], lens: LensModel, effects: CameraEffects,
                   frame_index: int, sun_px: tuple[float, float] | None
                   ) -> NDArray[np.uint8]:
     """The frame with `effects`; deterministic in (effects.seed, frame_index)."""
-    img = frame.astype(np.float32) * np.float32(effects.exposure)
     h, w = frame.shape[:2]
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    if effects.vignetting > 0:
-        r = np.hypot(xx - lens.center_x_px, yy - lens.center_y_px) / lens.radius_outer_px
-        img *= (1.0 - effects.vignetting * np.clip(r, 0, 1.2) ** 4)[..., None]
+    geometry = (h, w, float(lens.center_x_px), float(lens.center_y_px),
+                float(lens.radius_outer_px))
+    img = frame.astype(np.float32)
+    img *= _gain_map(*geometry, float(effects.exposure), float(effects.vignetting))
     if effects.flare > 0 and sun_px is not None:
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         sx, sy = sun_px
         gx, gy = 2 * lens.center_x_px - sx, 2 * lens.center_y_px - sy  # the ghost
         scale = 0.06 * lens.radius_outer_px
@@ -113,10 +164,38 @@ def apply_effects(frame: NDArray[np.uint8], lens: LensModel, effects: CameraEffe
         ghost = 0.35 * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * (1.8 * scale) ** 2))
         img += (effects.flare * 255.0 * (glow + ghost))[..., None] * np.float32(
             [0.85, 0.95, 1.0])
+    if effects.auto_gain:
+        # the mirror's mean on every 4th pixel: the annulus, not the housing or the reflection
+        r = _radius_map(*geometry)[::4, ::4]
+        mirror = (r >= lens.radius_inner_px / lens.radius_outer_px) & (r <= 1.0)
+        sample = img[::4, ::4][mirror]
+        mean = float(sample.mean()) if sample.size else effects.target_gray
+        gain = min(max(effects.target_gray / max(mean, 1e-3), 1.0 / effects.max_gain),
+                   effects.max_gain)
+        img *= np.float32(gain)
     if effects.noise_sigma > 0:
-        rng = np.random.default_rng([effects.seed, frame_index])
-        img += rng.normal(0.0, effects.noise_sigma, img.shape).astype(np.float32)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        flat = img.reshape(h, -1)
+        bank = _noise_bank(h, flat.shape[1], effects.seed)
+        dy, dx = np.random.default_rng([effects.seed, frame_index]).integers(
+            0, NOISE_BANK_PAD + 1, 2)
+        window = bank[dy:dy + h, dx:dx + flat.shape[1]]
+        flat += window * np.float32(effects.noise_sigma)
+    out = np.clip(np.rint(img, out=img), 0, 255, out=img).astype(np.uint8)
+    if effects.jpeg_quality > 0:
+        ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, effects.jpeg_quality])
+        out = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    return out
+
+
+def motion_blur(pano: NDArray[np.uint8], columns: float) -> NDArray[np.uint8]:
+    """A panorama smeared over `columns` columns (a yaw during the exposure), wrapping at
+    360 degrees."""
+    k = int(round(abs(columns)))
+    if k < 2:
+        return pano
+    pad = k // 2 + 1
+    wide = np.concatenate([pano[:, -pad:], pano, pano[:, :pad]], axis=1)
+    return cv2.blur(wide, (k, 1), borderType=cv2.BORDER_REPLICATE)[:, pad:-pad]
 
 
 # --- the scene: primitives, grid, textures ---------------------------------------------------
@@ -245,19 +324,22 @@ def primitive_grid(prims: NDArray, cell_m: float = GRID_CELL_M
     return start, items, np.array([origin_e, origin_n, cell_m, nx, ny], dtype=np.float64)
 
 
-def sky_vector(world: World) -> NDArray[np.float64]:
+def sky_vector(world: World, lighting: Lighting | None = None) -> NDArray[np.float64]:
     s = world.sky
+    light = lighting if lighting is not None else Lighting()
     az, el = math.radians(s.sun_azimuth_deg), math.radians(s.sun_elevation_deg)
-    v = np.zeros(10)
+    v = np.zeros(kernel.S_LENGTH)
     v[kernel.S_SUN_E] = math.sin(az) * math.cos(el)
     v[kernel.S_SUN_N] = math.cos(az) * math.cos(el)
     v[kernel.S_SUN_U] = math.sin(el)
     v[kernel.S_SUN_AZ], v[kernel.S_SUN_EL] = az, el
     v[kernel.S_EXPOSURE] = s.exposure
     v[kernel.S_COVER] = s.cloud_cover
-    v[kernel.S_HAZE_M] = 900.0
+    v[kernel.S_HAZE_M] = light.haze_m
     v[kernel.S_CLOUD_H_M] = 1500.0
     v[kernel.S_CLOUD_TILE_M] = 9000.0
+    v[kernel.S_DIRECT], v[kernel.S_AMBIENT] = light.direct, light.ambient
+    v[kernel.S_GLOW], v[kernel.S_GRAY] = light.sun_glow, light.sky_gray
     return v
 
 
@@ -275,14 +357,66 @@ def _spatial_order(prims: NDArray, cell_m: float = 16.0) -> NDArray[np.int64]:
     return np.argsort(code, kind="stable")
 
 
-def build_scene(world: World) -> Scene:
+def build_scene(world: World, lighting: Lighting | None = None) -> Scene:
+    """The scene of `world` (its sky already under the conditions) lit as `lighting` says."""
     prims, rgb = tree_primitives(world)
     order = _spatial_order(prims)
     prims, rgb = prims[order], rgb[order]
     start, items, grid = primitive_grid(prims)
     return Scene(prims=np.ascontiguousarray(prims), prim_rgb=np.ascontiguousarray(rgb),
                  cell_start=start, cell_items=items, grid=grid,
-                 textures=build_textures(world, prims), sky=sky_vector(world))
+                 textures=build_textures(world, prims, lighting),
+                 sky=sky_vector(world, lighting))
+
+
+class _Wind:
+    """Crowns swaying: per frame, the crown primitives' (east, north) moved by a gust wave
+    that travels with the wind plus a smaller flutter across it; trunks stay. Seeded by the
+    conditions' seed, a function of time only."""
+
+    def __init__(self, scene: Scene, wind: WindSpec, seed: int) -> None:
+        prims = scene.prims
+        self.crowns = np.nonzero(prims[:, kernel.P_TYPE] != kernel.CYLINDER)[0]
+        self.base_e = prims[self.crowns, kernel.P_E].copy()
+        self.base_n = prims[self.crowns, kernel.P_N].copy()
+        towards = math.radians(wind.towards_deg)
+        self.along = (math.sin(towards), math.cos(towards))  # (east, north)
+        rng = np.random.default_rng([seed, 0x57D])
+        phase0 = rng.uniform(0.0, 2.0 * math.pi)
+        # the gust front: one phase per position along the wind (lobes of a tree move together)
+        self.gust_phase = phase0 - 2.0 * math.pi * (
+            self.base_e * self.along[0] + self.base_n * self.along[1]) / wind.gust_wavelength_m
+        self.flutter_phase = rng.uniform(0.0, 2.0 * math.pi, len(self.crowns))
+        self.omega = 2.0 * math.pi / wind.period_s
+        self.sway_m = wind.sway_m
+        self.prims = prims.copy()
+        self.cull = kernel.cull_table(self.prims)
+        # the grid registers each primitive over its footprint padded by the largest sway
+        padded = prims.copy()
+        padded[:, kernel.P_RADIUS] += self.max_offset_m
+        self.cell_start, self.cell_items, self.grid = primitive_grid(padded)
+
+    @property
+    def max_offset_m(self) -> float:
+        return 1.3 * self.sway_m
+
+    def offsets_m(self, time_s: float) -> tuple[NDArray, NDArray]:
+        """(along, across) sway of each crown primitive at time_s, metres."""
+        along = self.sway_m * (0.55 + 0.45 * np.sin(self.omega * time_s + self.gust_phase))
+        across = 0.25 * self.sway_m * np.sin(1.7 * self.omega * time_s + self.flutter_phase)
+        return along, across
+
+    def at(self, time_s: float) -> tuple[NDArray, NDArray]:
+        """The primitive and cull tables at time_s (updated in place: call under the lock)."""
+        along, across = self.offsets_m(time_s)
+        ue, un = self.along
+        de = along * ue + across * un
+        dn = along * un - across * ue
+        self.prims[self.crowns, kernel.P_E] = self.base_e + de
+        self.prims[self.crowns, kernel.P_N] = self.base_n + dn
+        self.cull[self.crowns, kernel.C_E] = self.prims[self.crowns, kernel.P_E]
+        self.cull[self.crowns, kernel.C_N] = self.prims[self.crowns, kernel.P_N]
+        return self.prims, self.cull
 
 
 # --- the renderer ----------------------------------------------------------------------------
@@ -319,21 +453,30 @@ class _Rays:
 
 
 class Renderer:
-    """Renders one world through one lens; build once, call per pose (thread-safe)."""
+    """Renders one world through one lens under one set of conditions; build once, call per
+    pose (thread-safe). `conditions` (default: `clear`, the world as it is) set the sun, sky
+    and exposure of the scene, the wind, and the sensor effects and lens decentre of raw()."""
 
     def __init__(self, world: World, lens: LensModel, *, raw_oversample: float = 0.65,
                  max_terrain_m: float = 1200.0, max_objects_m: float = 320.0,
-                 scene: Scene | None = None) -> None:
+                 scene: Scene | None = None, conditions: Conditions | None = None) -> None:
         if not raw_oversample > 0:
             raise ValueError(f"raw_oversample must be positive, got {raw_oversample}")
-        self.world = world
+        self.conditions = conditions if conditions is not None else Conditions()
+        sky = self.conditions.sky_for(world.sky)
+        self.world = world if sky == world.sky else world.with_changes(sky=sky)
         self.lens = lens
-        self.scene = scene if scene is not None else build_scene(world)
+        self.scene = scene if scene is not None else build_scene(self.world,
+                                                                 self.conditions.lighting)
         self.max_terrain_m = max_terrain_m
         self.max_objects_m = max_objects_m
         self._rays = _Rays.of(lens)
         self._stamps = np.full(self.scene.prims.shape[0], -1, dtype=np.int64)
         self._cull = kernel.cull_table(self.scene.prims)
+        self._wind = (_Wind(self.scene, self.conditions.wind, self.conditions.seed)
+                      if self.conditions.wind.sway_m > 0 and len(self.scene.prims) else None)
+        self._effects = CameraEffects.of(self.conditions)
+        self._optics_lens = _decentred(lens, self.conditions)
         self._stamp_base = 0
         self._lock = threading.Lock()
         self._raw_oversample = raw_oversample
@@ -353,56 +496,64 @@ class Renderer:
     def gaze_rad(self, pose: CameraPose) -> float:
         return float(gaze_yaw_rad(pose.yaw_rad, math.radians(self.lens.yaw_offset_deg)))
 
-    def layers(self, pose: CameraPose) -> PanoramaLayers:
+    def layers(self, pose: CameraPose, *, time_s: float = 0.0) -> PanoramaLayers:
         rows, cols = len(self._rays.tan_el), len(self._rays.rel_az)
         bgr = np.empty((rows, cols, 3), np.uint8)
         depth = np.empty((rows, cols), np.float32)
         surface = np.empty((rows, cols), np.uint8)
-        self._render_into(bgr, depth, surface, self._rays, pose)
+        self._render_into(bgr, depth, surface, self._rays, pose, time_s)
         return PanoramaLayers(bgr, depth, surface)
 
-    def panorama_rgb(self, pose: CameraPose) -> NDArray[np.uint8]:
+    def panorama_rgb(self, pose: CameraPose, *, time_s: float = 0.0) -> NDArray[np.uint8]:
+        """The colour panorama (the scene's light and wind at time_s; no sensor effects)."""
         rows, cols = len(self._rays.tan_el), len(self._rays.rel_az)
         bgr = np.empty((rows, cols, 3), np.uint8)
-        self._render_into(bgr, None, None, self._rays, pose)
+        self._render_into(bgr, None, None, self._rays, pose, time_s)
         return bgr
 
-    def panorama(self, pose: CameraPose) -> NDArray[np.uint8]:
+    def panorama(self, pose: CameraPose, *, time_s: float = 0.0) -> NDArray[np.uint8]:
         """Gray panorama: the BGR one through the same BT.601 weights as deploy.to_gray."""
-        return cv2.cvtColor(self.panorama_rgb(pose), cv2.COLOR_BGR2GRAY)
+        return cv2.cvtColor(self.panorama_rgb(pose, time_s=time_s), cv2.COLOR_BGR2GRAY)
 
     def raw(self, pose: CameraPose, effects: CameraEffects | None = None,
-            frame_index: int = 0) -> NDArray[np.uint8]:
-        """The raw BGR donut frame, (image_height_px, image_width_px, 3); `effects` adds
-        sensor noise, vignetting, exposure changes or flare (seeded by frame_index)."""
+            frame_index: int = 0, *, time_s: float = 0.0, yaw_rate_rad_s: float = 0.0
+            ) -> NDArray[np.uint8]:
+        """The raw BGR donut frame, (image_height_px, image_width_px, 3), through the lens
+        as it really sits (decentred by the conditions), with the conditions' sensor effects,
+        or `effects` instead of them (seeded by frame_index). time_s drives the wind;
+        yaw_rate_rad_s blurs the frame over the conditions' shutter time."""
         if self._raw is None:
-            self._raw = _RawMaps.build(self.lens, self._raw_oversample)
+            self._raw = _RawMaps.build(self._optics_lens, self._raw_oversample)
         maps = self._raw
         canvas = np.empty(maps.canvas_shape, np.uint8)
         canvas[maps.background_rows:, :maps.background.shape[1]] = maps.background
         rows, cols = maps.pano_shape
         pano = np.empty((rows, cols, 3), np.uint8)
-        self._render_into(pano, None, None, maps.rays, pose)
+        self._render_into(pano, None, None, maps.rays, pose, time_s)
+        shutter = self.conditions.sensor.shutter_s
+        if shutter > 0 and yaw_rate_rad_s != 0:
+            pano = motion_blur(pano, yaw_rate_rad_s * shutter * cols / (2.0 * math.pi))
         canvas[:rows, :cols] = pano
         canvas[:rows, cols:] = pano[:, :1]  # the seam: bilinear taps past 360 degrees wrap
         frame = cv2.remap(canvas, maps.map1, maps.map2, cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_REPLICATE)
-        if effects is None or effects.is_identity:
+        effects = self._effects if effects is None else effects
+        if effects.is_identity:
             return frame
-        return apply_effects(frame, self.lens, effects, frame_index,
+        return apply_effects(frame, self._optics_lens, effects, frame_index,
                              self._sun_pixel(pose))
 
     def _sun_pixel(self, pose: CameraPose) -> tuple[float, float] | None:
         """Where the sun lies in the raw frame, if inside the lens's elevation range."""
         sky = self.world.sky
         az = math.radians(sky.sun_azimuth_deg) - self.gaze_rad(pose)
-        x, y = self.lens.pixel_from_ray(az, math.radians(sky.sun_elevation_deg))
+        x, y = self._optics_lens.pixel_from_ray(az, math.radians(sky.sun_elevation_deg))
         return None if not np.isfinite(x) else (float(x), float(y))
 
     # --- internals -----------------------------------------------------------------------
 
     def _render_into(self, bgr: NDArray, depth: NDArray | None, surface: NDArray | None,
-                     rays: _Rays, pose: CameraPose) -> None:
+                     rays: _Rays, pose: CameraPose, time_s: float = 0.0) -> None:
         """Render into bgr and, unless None, depth and surface (skipping them saves the
         kernel two strided writes per pixel, about 5% of a panorama)."""
         with_layers = depth is not None and surface is not None
@@ -418,6 +569,13 @@ class Renderer:
                 lut = kernel.sky_table(rays.sin_el, rays.cos_el, rays.tan_el, SKY_AZIMUTHS,
                                        s.sky, t.clouds)
                 self._sky_luts[id(rays)] = lut
+            if self._wind is None:
+                prims, cull = s.prims, self._cull
+                start, items, grid = s.cell_start, s.cell_items, s.grid
+            else:
+                prims, cull = self._wind.at(time_s)
+                start, items, grid = self._wind.cell_start, self._wind.cell_items, \
+                    self._wind.grid
             base = self._stamp_base
             self._stamp_base += len(az)
             kernel.render_columns(
@@ -425,9 +583,23 @@ class Renderer:
                 float(pose.east_m), float(pose.north_m), cam_z, rays.pixel_rad,
                 t.heightfield, t.heightfield_res_m, self._hf_max, t.macro, t.macro_res_m,
                 t.grass, t.grass_tile_m, t.clump, t.clump_tile_m, t.flowers, t.flowers_tile_m,
-                t.bark, t.noise3, s.sky, lut, s.prims, self._cull, s.prim_rgb, s.cell_start,
-                s.cell_items, s.grid, self._stamps, base, self.max_terrain_m,
+                t.bark, t.noise3, s.sky, lut, prims, cull, s.prim_rgb, start,
+                items, grid, self._stamps, base, self.max_terrain_m,
                 self.max_objects_m, self._z_top, with_layers)
+
+
+def _decentred(lens: LensModel, conditions: Conditions) -> LensModel:
+    """The lens as it really sits: its centre moved by the conditions' decentre."""
+    dx, dy = conditions.decentre_for(lens.image_width_px)
+    if dx == 0 and dy == 0:
+        return lens
+    try:
+        return lens.with_changes(center_x_px=lens.center_x_px + dx,
+                                 center_y_px=lens.center_y_px + dy)
+    except LensError as e:
+        raise ConditionsError(f"conditions {conditions.name!r}: 'sensor.decentre_px' "
+                              f"{conditions.sensor.decentre_px} moves the lens out of the "
+                              f"frame ({e})") from None
 
 
 @dataclass(frozen=True)

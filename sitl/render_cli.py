@@ -5,6 +5,8 @@
     homing-sitl render --world-file w.json --out frame.png    # a saved world
     homing-sitl render --save-world w.json --out frame.png    # save the world it rendered
     homing-sitl render --sheet --out sheet.png                # poses around the nest + landmarks
+    homing-sitl render --conditions field --at 538,569 --out f.png   # under field conditions
+    homing-sitl render --conditions-sheet --at 538,569 --out presets.png  # the four presets
 
 `--at` is east,north in world metres; `--yaw` is degrees clockwise from north (design.md).
 """
@@ -22,6 +24,7 @@ from numpy.typing import NDArray
 
 from homing.deploy.formats.calib import CalibrationError, load_calibration
 from homing.deploy.lens import LensError, LensModel
+from homing.sitl.conditions import PRESETS, add_conditions_argument, load_conditions
 from homing.sitl.render import DEFAULT_HEIGHT_M, CameraPose, Renderer, default_lens
 from homing.sitl.world import KINDS, Sky, World, WorldError, build_world
 
@@ -53,6 +56,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sheet", action="store_true",
                         help="write a contact sheet: poses around the nest and the landmark "
                              "worlds, raw and panorama")
+    add_conditions_argument(parser)
+    parser.add_argument("--conditions-sheet", action="store_true",
+                        help="write a contact sheet of the condition presets at the pose: raw "
+                             "donut and colour panorama per preset")
+    parser.add_argument("--time", type=float, default=0.0, metavar="S",
+                        help="time of the frame, s (drives the wind; default 0)")
+    parser.add_argument("--frame-index", type=int, default=0, metavar="N",
+                        help="frame number (seeds the sensor noise; default 0)")
     parser.add_argument("--out", type=Path, required=True, help="output PNG")
 
 
@@ -113,11 +124,16 @@ def run(args: argparse.Namespace) -> int:
         if not args.height > 0:
             raise UsageError(f"--height must be positive, got {args.height}")
         pose = CameraPose(east, north, math.radians(args.yaw), args.height)
-        renderer = Renderer(world, lens)
+        if args.conditions_sheet:
+            _write(args.out, conditions_sheet(world, lens, pose, time_s=args.time))
+            print(f"wrote {args.out}")
+            return 0
+        renderer = Renderer(world, lens, conditions=load_conditions(args.conditions))
         if args.panorama:
-            image = renderer.panorama_rgb(pose) if args.rgb else renderer.panorama(pose)
+            image = (renderer.panorama_rgb(pose, time_s=args.time) if args.rgb
+                     else renderer.panorama(pose, time_s=args.time))
         else:
-            image = renderer.raw(pose)
+            image = renderer.raw(pose, frame_index=args.frame_index, time_s=args.time)
         _write(args.out, image)
     except (UsageError, WorldError, CalibrationError, LensError, OSError) as e:
         print(f"homing-sitl render: {e}", file=sys.stderr)
@@ -174,6 +190,34 @@ def contact_sheet(world: World | None, lens: LensModel) -> NDArray[np.uint8]:
         lw = build_world(kind, 1)
         r = Renderer(lw, lens)
         rows.append(_sheet_row(r, CameraPose(*lw.nest_enu_m, 0.0), f"{kind}: nest, yaw 0"))
+    return _stacked(rows)
+
+
+def conditions_sheet(world: World, lens: LensModel, pose: CameraPose, *, time_s: float = 0.0,
+                     names: tuple[str, ...] = tuple(PRESETS)) -> NDArray[np.uint8]:
+    """One row per condition preset at `pose`: its raw donut (with the sensor effects) and
+    its colour panorama (the scene's light and wind; what the unwarp sees, before the
+    sensor)."""
+    rows = []
+    for name in names:
+        renderer = Renderer(world, lens, conditions=load_conditions(name))
+        raw = cv2.resize(renderer.raw(pose, time_s=time_s), (THUMB, THUMB),
+                         interpolation=cv2.INTER_AREA)
+        rgb = renderer.panorama_rgb(pose, time_s=time_s)
+        h = int(round(rgb.shape[0] * PANO_W / rgb.shape[1]))
+        right = np.full((THUMB, PANO_W, 3), 32, np.uint8)
+        right[(THUMB - h) // 2:(THUMB - h) // 2 + h] = cv2.resize(
+            rgb, (PANO_W, h), interpolation=cv2.INTER_AREA)
+        row = np.hstack([raw, np.full((THUMB, 8, 3), 32, np.uint8), right])
+        _label(row[:, THUMB + 8:], f"{name}: {world.kind} seed {world.seed}, "
+                                   f"E {pose.east_m:.1f} N {pose.north_m:.1f}, "
+                                   f"yaw {math.degrees(pose.yaw_rad):.0f}")
+        rows.append(row)
+    return _stacked(rows)
+
+
+def _stacked(rows: list[NDArray[np.uint8]]) -> NDArray[np.uint8]:
+    """Sheet rows one under the other with a thin dark gap."""
     gap = np.full((6, rows[0].shape[1], 3), 32, np.uint8)
     out = []
     for row in rows:

@@ -14,6 +14,7 @@ SIGTERM or SIGINT stops it cleanly (exit 0). Options and file formats: docs/sitl
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from homing.deploy.formats.truth import TruthRecord, TruthWriter
 from homing.deploy.lens import LensError
 from homing.sitl._mavlink_io import EndpointError, MavlinkHub, load_signing_key, parse_endpoint
 from homing.sitl.autopilot import Autopilot, AutopilotConfig, serve
+from homing.sitl.conditions import add_conditions_argument, load_conditions
 from homing.sitl.drift import DriftError, OdometryDrift, parse_drift
 from homing.sitl.dynamics import VEHICLE_MODELS, PointMassCopter, VehicleState, vehicle_model
 from homing.sitl.px4 import Px4
@@ -57,6 +59,7 @@ def add_camera_arguments(p: argparse.ArgumentParser) -> argparse._ArgumentGroup:
     c.add_argument("--jpeg-quality", type=int, default=90)
     c.add_argument("--calib-out", metavar="FILE",
                    help="write the calibration matching the simulated lens")
+    add_conditions_argument(c)
     return c
 
 
@@ -273,14 +276,18 @@ def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, tr
     lens = default_lens(args.camera_size)
     if args.calib_out:
         save_calibration(lens, args.calib_out, extra={"source": "homing-sitl run (simulated)"})
-    renderer = Renderer(world, lens)
+    renderer = Renderer(world, lens, conditions=load_conditions(args.conditions))
+    count = itertools.count()
 
     def frame() -> tuple[Any, float]:
         with autopilot.lock:  # the pose and its time, sampled together
             t = time.monotonic()
             s = autopilot.truth()
         east, north = truth_enu(s)
-        return renderer.raw(CameraPose(east, north, s.yaw_rad, height_fn(s))), t
+        # noise seeded by the frame's number, wind by the time since boot
+        return renderer.raw(CameraPose(east, north, s.yaw_rad, height_fn(s)),
+                            frame_index=next(count), time_s=t - autopilot.boot_s,
+                            yaw_rate_rad_s=s.yaw_rate_rad_s), t
 
     try:
         server_class = faults.camera_server_class() if faults is not None else CameraServer

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.sitl import _world_kernel as kernel
+from homing.sitl.conditions import Lighting
 from homing.sitl.noise import fbm_grid, tileable_fbm
 from homing.sitl.world import World
 
@@ -69,7 +70,8 @@ def _smoothstep(lo: float, hi: float, x: NDArray) -> NDArray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _crown_maps(world: World, prims: NDArray, n: int, res: float) -> tuple[NDArray, NDArray]:
+def _crown_maps(world: World, prims: NDArray, n: int, res: float, shadow_blur_m: float = 0.7
+                ) -> tuple[NDArray, NDArray]:
     """(cover, shadow) on the ground grid: crowns seen from above (for leaf litter) and the
     shadows of crowns and trunks cast away from the sun."""
     cover = np.zeros((n, n), np.float32)
@@ -103,12 +105,15 @@ def _crown_maps(world: World, prims: NDArray, n: int, res: float) -> tuple[NDArr
         axes = (int(rad / math.sin(el) * scale), int(rad * scale))
         cv2.ellipse(shadow, sc, axes, angle, 0, 360, 0.85, -1, cv2.LINE_AA, shift)
     cover = cv2.GaussianBlur(np.minimum(cover, 1.0), (0, 0), 2.0 / res)
-    shadow = cv2.GaussianBlur(np.minimum(shadow, 1.0), (0, 0), 0.7 / res)
+    shadow = cv2.GaussianBlur(np.minimum(shadow, 1.0), (0, 0), shadow_blur_m / res)
     return cover, shadow
 
 
-def ground_map(world: World, prims: NDArray) -> NDArray[np.float32]:
-    """(n, n, 4) float32: ground colour with sun, slope, shadows baked in; flower weight."""
+def ground_map(world: World, prims: NDArray, lighting: Lighting | None = None
+               ) -> NDArray[np.float32]:
+    """(n, n, 4) float32: ground colour with sun, slope, shadows baked in; flower weight.
+    `lighting` (the conditions' sky kind) weighs direct and diffuse light, softens shadows."""
+    light_kind = lighting if lighting is not None else Lighting()
     hf = world.heightfield
     res = world.terrain.resolution_m
     n = hf.shape[0]
@@ -119,7 +124,7 @@ def ground_map(world: World, prims: NDArray) -> NDArray[np.float32]:
     threshold = float(np.quantile(dirt_noise, 1.0 - g.dirt_fraction)) if g.dirt_fraction > 0 \
         else np.inf
     dirt = _smoothstep(threshold - 0.04, threshold + 0.04, dirt_noise)
-    cover, shadow = _crown_maps(world, prims, n, res)
+    cover, shadow = _crown_maps(world, prims, n, res, light_kind.shadow_blur_m)
     litter = np.clip(cover * 1.1, 0.0, 1.0)
     albedo = GRASS_LUSH + dryness[..., None] * (GRASS_DRY - GRASS_LUSH)
     albedo = albedo + (litter[..., None]) * (LITTER - albedo)
@@ -133,6 +138,9 @@ def ground_map(world: World, prims: NDArray) -> NDArray[np.float32]:
     sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
     direct = np.clip(normal @ sun, 0.0, 1.0) * (1.0 - shadow)
     ambient = 0.42 * (1.0 - 0.35 * cover)
+    if light_kind != Lighting():  # (a clear sky keeps today's expression, bit for bit)
+        ambient = ambient * light_kind.ambient
+        direct = direct * light_kind.direct
     light = ambient + 1.05 * direct
     out = np.empty((n, n, 4), np.float32)
     out[..., :3] = albedo * light[..., None]
@@ -188,13 +196,15 @@ def _cloud_texture(sky_seed: int) -> NDArray:
     return _frozen(tileable_fbm(512, 5, sky_seed * 13 + 3, 6, persistence=0.55))
 
 
-def build_textures(world: World, prims: NDArray) -> SceneTextures:
+def build_textures(world: World, prims: NDArray, lighting: Lighting | None = None
+                   ) -> SceneTextures:
     grass, clump, flowers, bark = _detail_textures(world.ground.seed)
     noise3 = np.random.default_rng([world.seed, 0x3D]).uniform(0.0, 1.0, (32, 32, 32)).astype(
         np.float32)
     return SceneTextures(
         heightfield=world.heightfield, heightfield_res_m=world.terrain.resolution_m,
-        macro=_quantised(ground_map(world, prims)), macro_res_m=world.terrain.resolution_m,
+        macro=_quantised(ground_map(world, prims, lighting)),
+        macro_res_m=world.terrain.resolution_m,
         grass=grass, grass_tile_m=2.5, clump=clump, clump_tile_m=19.0,
         flowers=flowers, flowers_tile_m=5.0, bark=bark, noise3=noise3,
         clouds=_cloud_texture(world.sky.seed),

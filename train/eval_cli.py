@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from homing.deploy.formats.cli import ExitCode, UsageError
+from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
 
 DESCRIPTION = ("Evaluate a trained run as in the paper: angular error at northward gaze on the "
                "training locations and on an unseen grid, confidence, stream plots, Grad-CAM, "
@@ -46,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exclude-radius", type=float, default=None, metavar="M",
                    help="views closer than this to the nest are not scored (default: the "
                         "run's, else the dataset's 0.05 m)")
+    add_conditions_argument(p, help="render the unseen grid under these field conditions "
+                            f"(the homing's; the training views stay the flight's): "
+                            f"{CONDITIONS_HELP}")
     p.add_argument("--no-gradcam", action="store_true", help="skip the Grad-CAM figure")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -61,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
                      world_kind=args.world, world_file=args.world_file,
                      compare_world=args.compare_world, views=args.views, batch_size=args.batch,
                      exclude_radius_m=args.exclude_radius, gradcam=not args.no_gradcam,
-                     progress=not args.quiet, view_cache=args.view_cache, gazes=args.gazes)
+                     progress=not args.quiet, view_cache=args.view_cache, gazes=args.gazes,
+                     conditions=args.conditions)
     try:
         summary = evaluate_run(cfg)
     except (EvaluationError, OSError) as e:

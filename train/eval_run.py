@@ -89,6 +89,7 @@ class EvalConfig:
     progress: bool = True
     view_cache: Path | None = None  # keep rendered evaluation views here (uint8 .npy)
     gazes: int = 1  # K-gaze looks on the grid (deploy.engine's), beside the single gaze
+    conditions: str = "clear"  # field conditions of the unseen grid (sitl/conditions.py)
 
 
 
@@ -236,19 +237,21 @@ def evaluate_run(cfg: EvalConfig) -> dict[str, Any]:
 
     def make_render() -> Callable[[float, float], NDArray[np.uint8]]:
         t0 = time.perf_counter()
-        render = view_renderer(world, lens, origin, cfg.views, height)
+        render = view_renderer(world, lens, origin, cfg.views, height, cfg.conditions)
         timings.add("renderer_build_s", t0)
         return render
 
     main = grid_predictions(
         model, make_render, grid, nest, timings, "grid", **_grid_options(cfg),
         keep_offsets=GRADCAM_OFFSETS_NE_M if cfg.gradcam else (),
-        cache_key=lambda pos: views_cache_key(world, lens, origin, height, cfg.views, pos))
+        cache_key=lambda pos: views_cache_key(world, lens, origin, height, cfg.views, pos,
+                                              cfg.conditions))
     pattern, noise = run_labels(run_summary, flight)
     train_stats, eval_stats, k1_stats = train.stats(), main.preds.stats(), main.preds_k1.stats()
     summary: dict[str, Any] = {
         "run": str(cfg.run_dir), "flight": str(flight_dir), "world": world.kind,
-        "world_seed": world.seed, "pattern": pattern, "label_noise_deg": noise,
+        "world_seed": world.seed, "conditions": cfg.conditions, "pattern": pattern,
+        "label_noise_deg": noise,
         "preset": run_summary.get("preset"), "train_seed": run_summary.get("seed"),
         "views": cfg.views, "grid_size_m": cfg.grid_size_m, "grid_spacing_m": cfg.grid_spacing_m,
         "exclude_radius_m": cfg.exclude_radius_m,
@@ -327,9 +330,10 @@ def landmark_experiment(model: BearingNet, world: Any, compare_kind: str, lens: 
     except WorldError as e:
         raise EvaluationError(f"--compare-world: {e}") from None
     turned = grid_predictions(
-        model, lambda: view_renderer(other, lens, origin, cfg.views, height_m), grid, nest,
-        timings, "compare", **_grid_options(cfg),
-        cache_key=lambda pos: views_cache_key(other, lens, origin, height_m, cfg.views, pos))
+        model, lambda: view_renderer(other, lens, origin, cfg.views, height_m, cfg.conditions),
+        grid, nest, timings, "compare", **_grid_options(cfg),
+        cache_key=lambda pos: views_cache_key(other, lens, origin, height_m, cfg.views, pos,
+                                              cfg.conditions))
     stats = turned.preds.stats()
     base_point = base.conv.point_ne_m
     expected = None if base_point is None else rotate_about_ne(base_point, nest,

@@ -5,6 +5,7 @@ the flight saw."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import sys
@@ -70,20 +71,25 @@ def camera_height_m(flight: Flight) -> float:
 
 
 def view_renderer(world: Any, lens: LensModel, origin_enu_m: tuple[float, float], views: str,
-                  height_m: float) -> Callable[[float, float], NDArray[np.uint8]]:
-    """render(north_m, east_m) -> uint8 panorama at northward gaze (local NED position)."""
+                  height_m: float, conditions: str = "clear"
+                  ) -> Callable[[float, float], NDArray[np.uint8]]:
+    """render(north_m, east_m) -> uint8 panorama at northward gaze (local NED position),
+    under the field `conditions` (a preset or file): panoramas get the light and wind, raw
+    views also the sensor effects (seeded by the view's number)."""
+    from homing.sitl.conditions import load_conditions
     from homing.sitl.render import CameraPose, Renderer
 
-    renderer = Renderer(world, lens)
+    renderer = Renderer(world, lens, conditions=load_conditions(conditions))
     yaw = northward_vehicle_yaw_rad(lens)
     unwarp = Unwarper(lens) if views == "raw" else None
+    count = itertools.count()
 
     def render(north_m: float, east_m: float) -> NDArray[np.uint8]:
         east, north = np.asarray(enu_from_ned([north_m, east_m])) + np.asarray(origin_enu_m)
         pose = CameraPose(float(east), float(north), yaw, height_m)
         if unwarp is None:
             return renderer.panorama(pose)
-        return unwarp(to_gray(renderer.raw(pose)))
+        return unwarp(to_gray(renderer.raw(pose, frame_index=next(count))))
 
     return render
 
@@ -116,8 +122,14 @@ def flight_render_mismatch(world: Any, flight: Flight, height_m: float) -> float
     pose = flight.poses[0]
     east, north = np.asarray(enu_from_ned([pose.north_m, pose.east_m])) + np.asarray(
         flight.meta.origin_enu_m)
-    now = Renderer(world, flight.meta.lens).raw(CameraPose(float(east), float(north),
-                                                           pose.yaw_rad, height_m))
+    recorded = flight.meta.camera.get("conditions")  # a flight rendered under conditions
+    if recorded is not None:
+        from homing.sitl.conditions import conditions_from_dict
+
+        recorded = conditions_from_dict(recorded, f"{flight.folder / 'meta.json'}: camera")
+    now = Renderer(world, flight.meta.lens, conditions=recorded).raw(
+        CameraPose(float(east), float(north), pose.yaw_rad, height_m),
+        time_s=float(pose.t_s))
     then = flight.frame(0)
     if then.shape != now.shape:
         then = then if then.ndim == now.ndim else to_gray(then)
@@ -127,7 +139,8 @@ def flight_render_mismatch(world: Any, flight: Flight, height_m: float) -> float
 
 
 def views_cache_key(world: Any, lens: LensModel, origin_enu_m: tuple[float, float],
-                    height_m: float, views: str, positions_ned_m: FloatArray) -> str:
+                    height_m: float, views: str, positions_ned_m: FloatArray,
+                    conditions: str = "clear") -> str:
     """What decides the rendered evaluation views, hashed: the world, the lens, where the
     flight's frame sits in the world, the camera height, the render path and the positions."""
     import hashlib
@@ -139,6 +152,10 @@ def views_cache_key(world: Any, lens: LensModel, origin_enu_m: tuple[float, floa
     h.update(json.dumps(world.to_dict(), sort_keys=True).encode())
     h.update(json.dumps([calibration_hash(lens), list(origin_enu_m), height_m, views]).encode())
     h.update(np.ascontiguousarray(positions_ned_m, dtype=np.float64).tobytes())
+    if conditions != "clear":  # (so that the keys of clear views stay what they were)
+        from homing.sitl.conditions import load_conditions
+
+        h.update(json.dumps(load_conditions(conditions).to_dict(), sort_keys=True).encode())
     return h.hexdigest()[:20]
 
 
