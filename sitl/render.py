@@ -37,6 +37,9 @@ DEFAULT_HEIGHT_M: Final = 1.89  # the paper's camera height above the terrain
 SURFACE_NAMES: Final = {kernel.SKY: "sky", kernel.GROUND: "ground", kernel.TRUNK: "trunk",
                         kernel.FOLIAGE: "foliage", kernel.FOLIAGE_BACK: "foliage (inside)"}
 GRID_CELL_M: Final = 4.0
+# A tilted raw frame is sampled from a panorama this much taller than the lens's range at
+# both ends: tilts up to it are exact; beyond, the outermost rows repeat.
+TILT_MARGIN_DEG: Final = 15.0
 SKY_AZIMUTHS: Final = 4096  # the sky is a lookup over this many absolute azimuths
 # Colours (display RGB, 0..1) of bark and foliage per species: broadleaf, conifer, bush.
 _BARK_RGB: Final = ((0.34, 0.29, 0.23), (0.30, 0.21, 0.15), (0.30, 0.25, 0.18))
@@ -56,12 +59,16 @@ def default_lens(size_px: int = 1080, output_rows: int = PANO_ROWS,
 
 @dataclass(frozen=True)
 class CameraPose:
-    """Where the camera is: world ENU metres, NED yaw of the vehicle (0 north, clockwise +)."""
+    """Where the camera is: world ENU metres, NED yaw of the vehicle (0 north, clockwise +),
+    and the vehicle's roll (right wing down +) and pitch (nose up +), which only raw() follows
+    (panoramas are the level view)."""
 
     east_m: float
     north_m: float
     yaw_rad: float
     height_above_terrain_m: float = DEFAULT_HEIGHT_M
+    roll_rad: float = 0.0
+    pitch_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -481,6 +488,7 @@ class Renderer:
         self._lock = threading.Lock()
         self._raw_oversample = raw_oversample
         self._raw: _RawMaps | None = None
+        self._raw_tilted: _RawMaps | None = None
         self._sky_luts: dict[int, NDArray[np.float32]] = {}
         self._hf_max = float(self.scene.textures.heightfield.max())
         prims = self.scene.prims
@@ -521,10 +529,18 @@ class Renderer:
         """The raw BGR donut frame, (image_height_px, image_width_px, 3), through the lens
         as it really sits (decentred by the conditions), with the conditions' sensor effects,
         or `effects` instead of them (seeded by frame_index). time_s drives the wind;
-        yaw_rate_rad_s blurs the frame over the conditions' shutter time."""
-        if self._raw is None:
-            self._raw = _RawMaps.build(self._optics_lens, self._raw_oversample)
-        maps = self._raw
+        yaw_rate_rad_s blurs the frame over the conditions' shutter time. A pose with roll or
+        pitch looks along the tilted optical axis (TILT_MARGIN_DEG)."""
+        tilted = pose.roll_rad != 0 or pose.pitch_rad != 0
+        if tilted:
+            if self._raw_tilted is None:
+                self._raw_tilted = _RawMaps.build(self._optics_lens, self._raw_oversample,
+                                                  TILT_MARGIN_DEG)
+            maps = self._raw_tilted
+        else:
+            if self._raw is None:
+                self._raw = _RawMaps.build(self._optics_lens, self._raw_oversample)
+            maps = self._raw
         canvas = np.empty(maps.canvas_shape, np.uint8)
         canvas[maps.background_rows:, :maps.background.shape[1]] = maps.background
         rows, cols = maps.pano_shape
@@ -535,7 +551,9 @@ class Renderer:
             pano = motion_blur(pano, yaw_rate_rad_s * shutter * cols / (2.0 * math.pi))
         canvas[:rows, :cols] = pano
         canvas[:rows, cols:] = pano[:, :1]  # the seam: bilinear taps past 360 degrees wrap
-        frame = cv2.remap(canvas, maps.map1, maps.map2, cv2.INTER_LINEAR,
+        map1, map2 = maps.maps_for(pose.roll_rad, pose.pitch_rad,
+                                   math.radians(self.lens.yaw_offset_deg))
+        frame = cv2.remap(canvas, map1, map2, cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_REPLICATE)
         effects = self._effects if effects is None else effects
         if effects.is_identity:
@@ -605,7 +623,11 @@ def _decentred(lens: LensModel, conditions: Conditions) -> LensModel:
 @dataclass(frozen=True)
 class _RawMaps:
     """The raw frame as one remap of a canvas: the oversampled panorama on top (one extra
-    column repeating column 0), the static lens background (reflection, housing) below."""
+    column repeating column 0), the static lens background (reflection, housing) below.
+
+    With margin_deg > 0 the panorama reaches margin_deg beyond the lens's elevation range and
+    the remap follows the camera's attitude (maps_for): each mirror pixel's camera-frame ray
+    is turned by roll and pitch into the level frame the panorama is rendered in."""
 
     rays: _Rays
     pano_shape: tuple[int, int]
@@ -614,12 +636,27 @@ class _RawMaps:
     canvas_shape: tuple[int, int, int]
     map1: NDArray
     map2: NDArray
+    margin_deg: float = 0.0
+    inside: NDArray | None = None      # flat indices of the mirror's pixels
+    rays_cam: NDArray | None = None    # (3, n) float32 camera-frame rays (forward, right, down)
+    el_max_rad: float = 0.0            # of the tilted panorama's row 0
+    row_step_rad: float = 1.0
+    az0_rad: float = 0.0               # of its column 0
+    background_x: NDArray | None = None
+    background_y: NDArray | None = None
 
     @classmethod
-    def build(cls, lens: LensModel, oversample: float) -> _RawMaps:
+    def build(cls, lens: LensModel, oversample: float, margin_deg: float = 0.0) -> _RawMaps:
         rows = int(math.ceil(lens.radius_outer_px - lens.radius_inner_px)) + 1
         cols = max(8, int(round(2.0 * math.pi * lens.radius_outer_px * oversample / 8.0)) * 8)
-        big = lens.with_changes(output_rows=rows, output_cols=cols)
+        if margin_deg > 0:  # the same row pitch, over a wider elevation range
+            span = lens.elevation_max_deg - lens.elevation_min_deg
+            rows = int(math.ceil((rows - 1) * (span + 2 * margin_deg) / span)) + 1
+            big = lens.with_changes(output_rows=rows, output_cols=cols,
+                                    elevation_min_deg=lens.elevation_min_deg - margin_deg,
+                                    elevation_max_deg=lens.elevation_max_deg + margin_deg)
+        else:
+            big = lens.with_changes(output_rows=rows, output_cols=cols)
         rays = _Rays.of(big)
         h, w = lens.image_height_px, lens.image_width_px
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -633,9 +670,54 @@ class _RawMaps:
         map_x = np.where(inside, col, xx).astype(np.float32)
         map_y = np.where(inside, row, yy + rows).astype(np.float32)
         map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        return cls(rays=rays, pano_shape=(rows, cols), background=lens_background(lens),
-                   background_rows=rows, canvas_shape=(rows + h, max(cols + 1, w), 3),
-                   map1=map1, map2=map2)
+        common = dict(rays=rays, pano_shape=(rows, cols), background=lens_background(lens),
+                      background_rows=rows, canvas_shape=(rows + h, max(cols + 1, w), 3),
+                      map1=map1, map2=map2)
+        if margin_deg <= 0:
+            return cls(**common)
+        a, e = az[inside], el[inside]
+        rays_cam = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
+        return cls(**common, margin_deg=margin_deg, inside=np.flatnonzero(inside),
+                   rays_cam=rays_cam.astype(np.float32), el_max_rad=float(el_grid[0]),
+                   row_step_rad=float(el_grid[0] - el_grid[1]),
+                   az0_rad=float(rays.rel_az[0]), background_x=map_x, background_y=map_y)
+
+    def maps_for(self, roll_rad: float, pitch_rad: float, mount_yaw_rad: float
+                 ) -> tuple[NDArray, NDArray]:
+        """The remap for a camera at this roll and pitch (NED body angles: roll right wing
+        down, pitch nose up), mounted at mount_yaw_rad on the body."""
+        if self.rays_cam is None or (roll_rad == 0 and pitch_rad == 0):
+            return self.map1, self.map2
+        assert self.inside is not None and self.background_x is not None
+        assert self.background_y is not None
+        turn = (_rot_z(-mount_yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad)
+                @ _rot_z(mount_yaw_rad)).astype(np.float32)
+        d = turn @ self.rays_cam
+        az = np.arctan2(d[1], d[0])
+        el = np.arcsin(np.clip(-d[2], -1.0, 1.0))
+        cols = self.pano_shape[1]
+        step = np.float32(2.0 * math.pi / cols)
+        map_x = self.background_x.copy()
+        map_y = self.background_y.copy()
+        map_x.flat[self.inside] = np.mod((az - np.float32(self.az0_rad)) / step, cols)
+        map_y.flat[self.inside] = (np.float32(self.el_max_rad) - el) / np.float32(
+            self.row_step_rad)
+        return map_x, map_y
+
+
+def _rot_x(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def lens_background(lens: LensModel) -> NDArray[np.uint8]:

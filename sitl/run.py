@@ -101,6 +101,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "docs/sitl.md)")
     c = add_camera_arguments(p)
     c.add_argument("--no-camera", action="store_true", help="autopilot only, no camera stream")
+    c.add_argument("--camera-attitude", action="store_true",
+                   help="the camera tilts with the vehicle's roll and pitch (which follow its "
+                        "acceleration); default: a level camera")
     f = p.add_argument_group("fault injection (docs/faults.md)")
     f.add_argument("--faults", metavar="FILE", help="a seeded, timed fault schedule (YAML)")
     f.add_argument("--fault-log", metavar="FILE",
@@ -285,7 +288,8 @@ def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, tr
             s = autopilot.truth()
         east, north = truth_enu(s)
         # noise seeded by the frame's number, wind by the time since boot
-        return renderer.raw(CameraPose(east, north, s.yaw_rad, height_fn(s)),
+        tilt = (s.roll_rad, s.pitch_rad) if args.camera_attitude else (0.0, 0.0)
+        return renderer.raw(CameraPose(east, north, s.yaw_rad, height_fn(s), *tilt),
                             frame_index=next(count), time_s=t - autopilot.boot_s,
                             yaw_rate_rad_s=s.yaw_rate_rad_s), t
 

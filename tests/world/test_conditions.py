@@ -380,3 +380,48 @@ def test_render_command_writes_a_field_frame(tmp_path: Path) -> None:
     args = parser.parse_args(["--world", "landmarks", "--size", "128", "--conditions", "field",
                               "--at", "538,569", "--out", str(out)])
     assert render_cli.run(args) == 0 and out.exists()
+
+
+# --- the camera's attitude ------------------------------------------------------------------
+
+
+def test_a_tilted_camera_moves_the_horizon_by_the_predicted_amount(landmarks: World) -> None:
+    from homing.deploy.unwarp import Unwarper, to_gray  # the onboard unwarp (level calib)
+
+    lens = default_lens(540)
+    r = Renderer(landmarks, lens)
+    unwarp = Unwarper(lens)
+    yaw = math.pi / 2  # gaze east
+    step_deg = (lens.elevation_max_deg - lens.elevation_min_deg) / (lens.output_rows - 1)
+    rel_az = lens.panorama_azimuths_rad()
+    level = unwarp(to_gray(r.raw(CameraPose(*landmarks.nest_enu_m, yaw)))).astype(float)
+    pitch, roll = 4.0, 3.0
+    tilted = unwarp(to_gray(r.raw(CameraPose(*landmarks.nest_enu_m, yaw,
+                                             roll_rad=math.radians(roll),
+                                             pitch_rad=math.radians(pitch))))).astype(float)
+    band = slice(50, 151)  # +15..-15 degrees around the horizon
+
+    def shift_rows(col: int) -> int:
+        """How many rows the column's content around the horizon moved down (best match)."""
+        ref = level[band, col]
+        costs = [np.abs(tilted[band.start + k:band.stop + k, col] - ref).mean()
+                 for k in range(-30, 31)]
+        return int(np.argmin(costs)) - 30
+
+    cols = np.arange(0, lens.output_cols, 25)
+    measured_deg = np.array([-shift_rows(int(c)) * step_deg for c in cols])
+    # nose up: the horizon ahead drops by the pitch; right wing down: on the right it rises
+    predicted_deg = -pitch * np.cos(rel_az[cols]) + roll * np.sin(rel_az[cols])
+    err = np.abs(measured_deg - predicted_deg)
+    assert np.median(err) <= 0.35 and np.quantile(err, 0.9) <= 0.7
+    for col, want in ((900, -pitch), (0, pitch), (1350, roll), (450, -roll)):
+        i = int(np.argmin(np.abs(cols - col)))
+        assert measured_deg[i] == pytest.approx(want, abs=0.7)
+
+
+def test_a_level_pose_takes_the_level_path(landmarks: World) -> None:
+    r = Renderer(landmarks, default_lens(256))
+    pose = CameraPose(*landmarks.nest_enu_m, 0.3)
+    assert np.array_equal(r.raw(pose), r.raw(CameraPose(*landmarks.nest_enu_m, 0.3, 1.89,
+                                                        0.0, 0.0)))
+    assert r._raw_tilted is None  # no tilted maps were built
