@@ -425,3 +425,38 @@ def test_a_level_pose_takes_the_level_path(landmarks: World) -> None:
     assert np.array_equal(r.raw(pose), r.raw(CameraPose(*landmarks.nest_enu_m, 0.3, 1.89,
                                                         0.0, 0.0)))
     assert r._raw_tilted is None  # no tilted maps were built
+
+
+def test_learning_flight_renders_and_records_its_conditions(tmp_path: Path) -> None:
+    from homing.deploy.formats.learning_flight import read_flight
+    from homing.sitl import learning_flight
+
+    parser = _parser("learning-flight")
+    frames = {}
+    for name in ("clear", "field"):
+        out = tmp_path / name
+        args = parser.parse_args(["--world", "landmarks", "--pattern", "grid", "--grid-size",
+                                  "1", "--size", "96", "--out", str(out), "--quiet",
+                                  "--conditions", name])
+        assert learning_flight.run(args) == 0
+        flight = read_flight(out)
+        frames[name] = flight.frame(0)
+        recorded = flight.meta.camera.get("conditions")
+        assert (recorded is None) if name == "clear" else (
+            conditions_from_dict(recorded) == load_conditions("field"))
+    assert np.abs(frames["clear"].astype(int) - frames["field"].astype(int)).mean() > 3
+
+
+def test_eval_views_render_under_the_conditions_and_key_the_cache_by_them(
+        landmarks: World) -> None:
+    from homing.train.eval_views import view_renderer, views_cache_key
+
+    lens = default_lens(128, output_rows=51, output_cols=450)
+    origin = landmarks.nest_enu_m
+    clear = view_renderer(landmarks, lens, origin, "panorama", 1.89)(0.0, 0.0)
+    evening = view_renderer(landmarks, lens, origin, "panorama", 1.89, "evening")(0.0, 0.0)
+    assert clear.shape == evening.shape and np.abs(clear.astype(int) - evening).mean() > 2
+    pos = np.zeros((1, 2))
+    key = views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos)
+    assert key == views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos, "clear")
+    assert key != views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos, "evening")
