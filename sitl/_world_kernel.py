@@ -645,3 +645,25 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
             for i in range(3):
                 v = rgb[2 - i] * exposure * 255.0
                 out[r, c, i] = 255 if v >= 255.0 else (0 if v <= 0.0 else int(v + 0.5))
+
+
+@_jit
+def tilted_maps(map_x, map_y, inside, rays_cam, turn, az0, col_step, cols, el_max, row_step):
+    """Remap coordinates of a tilted camera: each mirror pixel inside[k] (flat index) with
+    camera-frame ray rays_cam[:, k] (forward, right, down), turned by the 3 x 3 `turn` into the
+    level frame, looks at panorama column (az - az0) / col_step (mod cols) and row
+    (el_max - el) / row_step. The other pixels keep the maps' values (the lens background)."""
+    fx, fy = map_x.reshape(-1), map_y.reshape(-1)
+    for k in range(inside.shape[0]):
+        x, y, z = rays_cam[0, k], rays_cam[1, k], rays_cam[2, k]
+        dx = turn[0, 0] * x + turn[0, 1] * y + turn[0, 2] * z
+        dy = turn[1, 0] * x + turn[1, 1] * y + turn[1, 2] * z
+        dz = turn[2, 0] * x + turn[2, 1] * y + turn[2, 2] * z
+        u = (math.atan2(dy, dx) - az0) / col_step
+        if u < 0.0:
+            u += cols
+        elif u >= cols:
+            u -= cols
+        i = inside[k]
+        fx[i] = u
+        fy[i] = (el_max - math.asin(min(max(-dz, -1.0), 1.0))) / row_step

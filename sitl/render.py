@@ -40,6 +40,7 @@ GRID_CELL_M: Final = 4.0
 # A tilted raw frame is sampled from a panorama this much taller than the lens's range at
 # both ends: tilts up to it are exact; beyond, the outermost rows repeat.
 TILT_MARGIN_DEG: Final = 15.0
+TILT_STEP_DEG: Final = 5.0
 SKY_AZIMUTHS: Final = 4096  # the sky is a lookup over this many absolute azimuths
 # Colours (display RGB, 0..1) of bark and foliage per species: broadleaf, conifer, bush.
 _BARK_RGB: Final = ((0.34, 0.29, 0.23), (0.30, 0.21, 0.15), (0.30, 0.25, 0.18))
@@ -488,7 +489,7 @@ class Renderer:
         self._lock = threading.Lock()
         self._raw_oversample = raw_oversample
         self._raw: _RawMaps | None = None
-        self._raw_tilted: _RawMaps | None = None
+        self._raw_tilted: dict[float, _RawMaps] = {}  # by margin (deg)
         self._sky_luts: dict[int, NDArray[np.float32]] = {}
         self._hf_max = float(self.scene.textures.heightfield.max())
         prims = self.scene.prims
@@ -531,12 +532,8 @@ class Renderer:
         or `effects` instead of them (seeded by frame_index). time_s drives the wind;
         yaw_rate_rad_s blurs the frame over the conditions' shutter time. A pose with roll or
         pitch looks along the tilted optical axis (TILT_MARGIN_DEG)."""
-        tilted = pose.roll_rad != 0 or pose.pitch_rad != 0
-        if tilted:
-            if self._raw_tilted is None:
-                self._raw_tilted = _RawMaps.build(self._optics_lens, self._raw_oversample,
-                                                  TILT_MARGIN_DEG)
-            maps = self._raw_tilted
+        if pose.roll_rad != 0 or pose.pitch_rad != 0:
+            maps = self._tilted_maps(pose)
         else:
             if self._raw is None:
                 self._raw = _RawMaps.build(self._optics_lens, self._raw_oversample)
@@ -560,6 +557,19 @@ class Renderer:
             return frame
         return apply_effects(frame, self._optics_lens, effects, frame_index,
                              self._sun_pixel(pose))
+
+    def _tilted_maps(self, pose: CameraPose) -> _RawMaps:
+        """The raw maps whose panorama reaches far enough for this tilt: margins in steps of
+        TILT_STEP_DEG (a taller panorama costs render time), built once each."""
+        tilt_deg = math.degrees(math.acos(min(1.0, math.cos(pose.roll_rad)
+                                              * math.cos(pose.pitch_rad))))
+        margin = min(TILT_MARGIN_DEG, TILT_STEP_DEG * max(1, math.ceil(tilt_deg / TILT_STEP_DEG
+                                                                       - 1e-9)))
+        maps = self._raw_tilted.get(margin)
+        if maps is None:
+            maps = _RawMaps.build(self._optics_lens, self._raw_oversample, margin)
+            self._raw_tilted[margin] = maps
+        return maps
 
     def _sun_pixel(self, pose: CameraPose) -> tuple[float, float] | None:
         """Where the sun lies in the raw frame, if inside the lens's elevation range."""
@@ -691,17 +701,12 @@ class _RawMaps:
         assert self.inside is not None and self.background_x is not None
         assert self.background_y is not None
         turn = (_rot_z(-mount_yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad)
-                @ _rot_z(mount_yaw_rad)).astype(np.float32)
-        d = turn @ self.rays_cam
-        az = np.arctan2(d[1], d[0])
-        el = np.arcsin(np.clip(-d[2], -1.0, 1.0))
-        cols = self.pano_shape[1]
-        step = np.float32(2.0 * math.pi / cols)
+                @ _rot_z(mount_yaw_rad))
         map_x = self.background_x.copy()
         map_y = self.background_y.copy()
-        map_x.flat[self.inside] = np.mod((az - np.float32(self.az0_rad)) / step, cols)
-        map_y.flat[self.inside] = (np.float32(self.el_max_rad) - el) / np.float32(
-            self.row_step_rad)
+        kernel.tilted_maps(map_x, map_y, self.inside, self.rays_cam, turn, self.az0_rad,
+                           2.0 * math.pi / self.pano_shape[1], float(self.pano_shape[1]),
+                           self.el_max_rad, self.row_step_rad)
         return map_x, map_y
 
 

@@ -424,7 +424,7 @@ def test_a_level_pose_takes_the_level_path(landmarks: World) -> None:
     pose = CameraPose(*landmarks.nest_enu_m, 0.3)
     assert np.array_equal(r.raw(pose), r.raw(CameraPose(*landmarks.nest_enu_m, 0.3, 1.89,
                                                         0.0, 0.0)))
-    assert r._raw_tilted is None  # no tilted maps were built
+    assert not r._raw_tilted  # no tilted maps were built
 
 
 def test_learning_flight_renders_and_records_its_conditions(tmp_path: Path) -> None:
