@@ -131,3 +131,17 @@ def test_raw_views_go_through_the_flights_unwarp(tiny_run: Path, tmp_path: Path)
                       "--quiet", "--no-gradcam", "--compare-world", "none"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["views"] == "raw" and s["eval_count"] == 8 and math.isfinite(s["eval_error_deg_mean"])
+
+
+def test_the_unseen_grid_renders_under_the_homing_conditions(tiny_run: Path,
+                                                             tmp_path: Path) -> None:
+    outputs = {}
+    for name in ("clear", "overcast"):
+        out = tmp_path / name
+        assert eval_main([str(tiny_run), "--out", str(out), "--eval-grid", "5", "--quiet",
+                          "--no-gradcam", "--compare-world", "none", "--conditions",
+                          name]) == 0
+        assert json.loads((out / "summary.json").read_text())["conditions"] == name
+        with np.load(out / "predictions.npz") as p:
+            outputs[name] = p["grid_output_xy"]
+    assert not np.allclose(outputs["clear"], outputs["overcast"])  # other views, other outputs
