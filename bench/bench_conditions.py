@@ -33,6 +33,22 @@ def _median_ms(fn, frames: int) -> tuple[float, float]:
     return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
 
 
+def _measure(r: Renderer, roll: float, pitch: float, frames: int
+             ) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(raw, panorama) medians (wall, CPU ms) over the poses at this roll and pitch."""
+
+    def pose(i: int) -> CameraPose:
+        p = POSES[i % len(POSES)]
+        return CameraPose(p.east_m, p.north_m, p.yaw_rad, roll_rad=roll, pitch_rad=pitch)
+
+    r.raw(pose(0), time_s=0.0, yaw_rate_rad_s=0.5)  # maps, sky tables
+    r.panorama(pose(0))
+    raw = _median_ms(lambda i: r.raw(pose(i), frame_index=i, time_s=i / 15.0,
+                                     yaw_rate_rad_s=0.5), frames)
+    pano = _median_ms(lambda i: r.panorama(pose(i), time_s=i / 15.0), frames)
+    return raw, pano
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=20)
@@ -47,16 +63,7 @@ def main() -> None:
         r = Renderer(world, default_lens(1080), conditions=conditions,
                      scene=base.scene if conditions.sky_for(world.sky) == world.sky
                      and conditions.sky.kind == "clear" else None)
-
-        def pose(i: int) -> CameraPose:
-            p = POSES[i % len(POSES)]
-            return CameraPose(p.east_m, p.north_m, p.yaw_rad, roll_rad=roll, pitch_rad=pitch)
-
-        r.raw(pose(0), time_s=0.0, yaw_rate_rad_s=0.5)  # maps, sky tables
-        r.panorama(pose(0))
-        raw = _median_ms(lambda i: r.raw(pose(i), frame_index=i, time_s=i / 15.0,
-                                         yaw_rate_rad_s=0.5), args.frames)
-        pano = _median_ms(lambda i: r.panorama(pose(i), time_s=i / 15.0), args.frames)
+        raw, pano = _measure(r, roll, pitch, args.frames)
         print(json.dumps({"conditions": label, "frames": args.frames,
                           "raw_1080_ms": round(raw[0], 1), "raw_1080_cpu_ms": round(raw[1], 1),
                           "panorama_ms": round(pano[0], 1),

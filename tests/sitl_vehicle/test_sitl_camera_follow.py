@@ -168,7 +168,7 @@ def test_frames_are_placed_at_the_origin_in_the_world_and_refused_without_a_pose
         def __init__(self) -> None:
             self.poses: list[Any] = []
 
-        def raw(self, pose: Any) -> np.ndarray:
+        def raw(self, pose: Any, **_: Any) -> np.ndarray:  # (frame_index, time_s)
             self.poses.append(pose)
             return np.zeros((4, 4, 3), np.uint8)
 
