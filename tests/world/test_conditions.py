@@ -20,6 +20,7 @@ from homing.sitl.conditions import (
     Conditions,
     ConditionsError,
     SensorSpec,
+    SkySpec,
     WindSpec,
     conditions_from_dict,
     load_conditions,
@@ -168,6 +169,21 @@ def test_overcast_has_no_sun_disc(landmarks: World) -> None:
 
     over_r = Renderer(landmarks, lens, conditions=load_conditions("overcast"))
     assert shadow_contrast(Renderer(landmarks, lens)) < 0.75 * shadow_contrast(over_r)
+
+
+def test_a_hazy_sky_lies_between_clear_and_overcast(landmarks: World) -> None:
+    lens = default_lens(256)
+    pose = CameraPose(*landmarks.nest_enu_m, 0.0)
+    hazy = Conditions(name="h", sky=SkySpec(kind="hazy"))
+    sky = Renderer(landmarks, lens).layers(pose).surface == kernel.SKY
+
+    def saturation(conditions: Conditions | None) -> float:
+        """Blue over red of the sky, mean (a clear sky is blue, an overcast one gray)."""
+        img = Renderer(landmarks, lens, conditions=conditions).panorama_rgb(pose).astype(float)
+        return float((img[..., 0] - img[..., 2])[sky].mean())
+
+    clear, over = saturation(None), saturation(load_conditions("overcast"))
+    assert over < saturation(hazy) < clear
 
 
 def test_evening_moves_the_suns_column_by_45_degrees(landmarks: World) -> None:
