@@ -667,3 +667,24 @@ def tilted_maps(map_x, map_y, inside, rays_cam, turn, az0, col_step, cols, el_ma
         i = inside[k]
         fx[i] = u
         fy[i] = (el_max - math.asin(min(max(-dz, -1.0), 1.0))) / row_step
+
+
+@_jit
+def sensor_pass(frame, gain, flare, gain_k, noise, sigma, out):
+    """out = round((frame * gain + flare) * gain_k + sigma * noise), clipped to 0..255, in one
+    pass: frame, out (h, w, 3) uint8; gain (h, w) float32 (exposure x vignetting); flare
+    (h, w, 3) float32 or empty; noise (h, >= 3w) float32 window or empty."""
+    h, w = frame.shape[0], frame.shape[1]
+    with_flare = flare.shape[0] > 0
+    with_noise = noise.shape[0] > 0 and sigma > 0.0
+    for y in range(h):
+        for x in range(w):
+            g = gain[y, x]
+            for c in range(3):
+                v = frame[y, x, c] * g
+                if with_flare:
+                    v += flare[y, x, c]
+                v *= gain_k
+                if with_noise:
+                    v += sigma * noise[y, 3 * x + c]
+                out[y, x, c] = 255 if v >= 254.5 else (0 if v < 0.5 else int(v + 0.5))

@@ -132,10 +132,10 @@ def _radius_map(h: int, w: int, cx: float, cy: float, r_out: float) -> NDArray[n
 @lru_cache(maxsize=8)
 def _gain_map(h: int, w: int, cx: float, cy: float, r_out: float, exposure: float,
               vignetting: float) -> NDArray[np.float32]:
-    """(h, w, 1) exposure times the vignetting falloff (read-only)."""
+    """(h, w) exposure times the vignetting falloff (read-only)."""
     r = _radius_map(h, w, cx, cy, r_out)
     g = np.float32(exposure) * (1.0 - np.float32(vignetting) * np.clip(r, 0, 1.2) ** 4)
-    g = np.ascontiguousarray(g[..., None], dtype=np.float32)
+    g = np.ascontiguousarray(g, dtype=np.float32)
     g.flags.writeable = False
     return g
 
@@ -146,8 +146,8 @@ NOISE_BANK_PAD: Final = 64  # a frame's noise is a window of a bank this much la
 @lru_cache(maxsize=4)
 def _noise_bank(h: int, w3: int, seed: int) -> NDArray[np.float32]:
     """Unit Gaussian noise, (h + pad, w3 + pad), drawn once per (size, seed): each frame reads
-    a window at a seeded offset (cheap, unlike ~4 M fresh normals a frame; windows at
-    different offsets are independent per pixel within a frame)."""
+    a window at a seeded offset (cheap, unlike ~4 M fresh normals a frame; within a frame the
+    noise is independent per pixel and channel)."""
     rng = np.random.default_rng([seed, 0x0153])
     bank = rng.standard_normal((h + NOISE_BANK_PAD, w3 + NOISE_BANK_PAD), dtype=np.float32)
     bank.flags.writeable = False
@@ -161,8 +161,8 @@ def apply_effects(frame: NDArray[np.uint8], lens: LensModel, effects: CameraEffe
     h, w = frame.shape[:2]
     geometry = (h, w, float(lens.center_x_px), float(lens.center_y_px),
                 float(lens.radius_outer_px))
-    img = frame.astype(np.float32)
-    img *= _gain_map(*geometry, float(effects.exposure), float(effects.vignetting))
+    gain = _gain_map(*geometry, float(effects.exposure), float(effects.vignetting))
+    flare = np.zeros((0, 0, 3), np.float32)
     if effects.flare > 0 and sun_px is not None:
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         sx, sy = sun_px
@@ -170,25 +170,28 @@ def apply_effects(frame: NDArray[np.uint8], lens: LensModel, effects: CameraEffe
         scale = 0.06 * lens.radius_outer_px
         glow = np.exp(-((xx - sx) ** 2 + (yy - sy) ** 2) / (2 * scale**2))
         ghost = 0.35 * np.exp(-((xx - gx) ** 2 + (yy - gy) ** 2) / (2 * (1.8 * scale) ** 2))
-        img += (effects.flare * 255.0 * (glow + ghost))[..., None] * np.float32(
-            [0.85, 0.95, 1.0])
+        flare = np.ascontiguousarray((effects.flare * 255.0 * (glow + ghost))[..., None]
+                                     * np.float32([0.85, 0.95, 1.0]), dtype=np.float32)
+    gain_k = 1.0
     if effects.auto_gain:
         # the mirror's mean on every 4th pixel: the annulus, not the housing or the reflection
         r = _radius_map(*geometry)[::4, ::4]
         mirror = (r >= lens.radius_inner_px / lens.radius_outer_px) & (r <= 1.0)
-        sample = img[::4, ::4][mirror]
-        mean = float(sample.mean()) if sample.size else effects.target_gray
-        gain = min(max(effects.target_gray / max(mean, 1e-3), 1.0 / effects.max_gain),
-                   effects.max_gain)
-        img *= np.float32(gain)
+        sample = frame[::4, ::4].astype(np.float32) * gain[::4, ::4, None]
+        if flare.size:
+            sample += flare[::4, ::4]
+        mean = float(sample[mirror].mean()) if mirror.any() else effects.target_gray
+        gain_k = min(max(effects.target_gray / max(mean, 1e-3), 1.0 / effects.max_gain),
+                     effects.max_gain)
+    noise = np.zeros((0, 0), np.float32)
     if effects.noise_sigma > 0:
-        flat = img.reshape(h, -1)
-        bank = _noise_bank(h, flat.shape[1], effects.seed)
+        bank = _noise_bank(h, 3 * w, effects.seed)
         dy, dx = np.random.default_rng([effects.seed, frame_index]).integers(
             0, NOISE_BANK_PAD + 1, 2)
-        window = bank[dy:dy + h, dx:dx + flat.shape[1]]
-        flat += window * np.float32(effects.noise_sigma)
-    out = np.clip(np.rint(img, out=img), 0, 255, out=img).astype(np.uint8)
+        noise = bank[dy:dy + h, dx:dx + 3 * w]
+    out = np.empty_like(frame)
+    kernel.sensor_pass(np.ascontiguousarray(frame), gain, flare, float(gain_k), noise,
+                       float(effects.noise_sigma), out)
     if effects.jpeg_quality > 0:
         ok, data = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, effects.jpeg_quality])
         out = cv2.imdecode(data, cv2.IMREAD_COLOR)
