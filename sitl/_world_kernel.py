@@ -648,25 +648,44 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
 
 
 @_jit
-def tilted_maps(map_x, map_y, inside, rays_cam, turn, az0, col_step, cols, el_max, row_step):
-    """Remap coordinates of a tilted camera: each mirror pixel inside[k] (flat index) with
-    camera-frame ray rays_cam[:, k] (forward, right, down), turned by the 3 x 3 `turn` into the
-    level frame, looks at panorama column (az - az0) / col_step (mod cols) and row
-    (el_max - el) / row_step. The other pixels keep the maps' values (the lens background)."""
-    fx, fy = map_x.reshape(-1), map_y.reshape(-1)
-    for k in range(inside.shape[0]):
+def tilt_deltas(du, dv, rays_cam, az_cam, el_cam, turn, col_step, row_step):
+    """On a coarse grid: how far (panorama columns du, rows dv) each ray rays_cam[:, k]
+    (forward, right, down; its camera-frame azimuth and elevation az_cam, el_cam) moves when
+    turned by the 3 x 3 `turn`. Small and smooth over the annulus (no seam at +-180 degrees),
+    so a bilinear upsampling of it is exact to well under a pixel."""
+    fu, fv = du.reshape(-1), dv.reshape(-1)
+    for k in range(rays_cam.shape[1]):
         x, y, z = rays_cam[0, k], rays_cam[1, k], rays_cam[2, k]
         dx = turn[0, 0] * x + turn[0, 1] * y + turn[0, 2] * z
         dy = turn[1, 0] * x + turn[1, 1] * y + turn[1, 2] * z
         dz = turn[2, 0] * x + turn[2, 1] * y + turn[2, 2] * z
-        u = (math.atan2(dy, dx) - az0) / col_step
-        if u < 0.0:
-            u += cols
-        elif u >= cols:
-            u -= cols
-        i = inside[k]
-        fx[i] = u
-        fy[i] = (el_max - math.asin(min(max(-dz, -1.0), 1.0))) / row_step
+        d_az = math.atan2(dy, dx) - az_cam[k]
+        if d_az > math.pi:
+            d_az -= 2.0 * math.pi
+        elif d_az < -math.pi:
+            d_az += 2.0 * math.pi
+        fu[k] = d_az / col_step
+        fv[k] = (el_cam[k] - math.asin(min(max(-dz, -1.0), 1.0))) / row_step
+
+
+@_jit
+def tilted_maps(map_x, map_y, base_x, base_y, inside, du, dv, cols):
+    """map = base + (du, dv) on the mirror's pixels (inside != 0), the column wrapped into
+    [0, cols); elsewhere base (the lens background)."""
+    h, w = base_x.shape[0], base_x.shape[1]
+    for y in range(h):
+        for x in range(w):
+            if inside[y, x]:
+                u = base_x[y, x] + du[y, x]
+                if u < 0.0:
+                    u += cols
+                elif u >= cols:
+                    u -= cols
+                map_x[y, x] = u
+                map_y[y, x] = base_y[y, x] + dv[y, x]
+            else:
+                map_x[y, x] = base_x[y, x]
+                map_y[y, x] = base_y[y, x]
 
 
 @_jit

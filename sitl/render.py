@@ -650,13 +650,10 @@ class _RawMaps:
     map1: NDArray
     map2: NDArray
     margin_deg: float = 0.0
-    inside: NDArray | None = None      # flat indices of the mirror's pixels
-    rays_cam: NDArray | None = None    # (3, n) float32 camera-frame rays (forward, right, down)
-    el_max_rad: float = 0.0            # of the tilted panorama's row 0
-    row_step_rad: float = 1.0
-    az0_rad: float = 0.0               # of its column 0
-    background_x: NDArray | None = None
-    background_y: NDArray | None = None
+    inside: NDArray | None = None      # (h, w) uint8: the mirror's pixels
+    base_x: NDArray | None = None      # the level remap onto this (taller) panorama
+    base_y: NDArray | None = None
+    coarse: _CoarseRays | None = None  # rays on a grid TILT_GRID_PX apart
 
     @classmethod
     def build(cls, lens: LensModel, oversample: float, margin_deg: float = 0.0) -> _RawMaps:
@@ -688,29 +685,70 @@ class _RawMaps:
                       map1=map1, map2=map2)
         if margin_deg <= 0:
             return cls(**common)
-        a, e = az[inside], el[inside]
-        rays_cam = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
-        return cls(**common, margin_deg=margin_deg, inside=np.flatnonzero(inside),
-                   rays_cam=rays_cam.astype(np.float32), el_max_rad=float(el_grid[0]),
-                   row_step_rad=float(el_grid[0] - el_grid[1]),
-                   az0_rad=float(rays.rel_az[0]), background_x=map_x, background_y=map_y)
+        return cls(**common, margin_deg=margin_deg, inside=inside.astype(np.uint8),
+                   base_x=map_x, base_y=map_y, coarse=_CoarseRays.of(lens, big))
 
     def maps_for(self, roll_rad: float, pitch_rad: float, mount_yaw_rad: float
                  ) -> tuple[NDArray, NDArray]:
         """The remap for a camera at this roll and pitch (NED body angles: roll right wing
-        down, pitch nose up), mounted at mount_yaw_rad on the body."""
-        if self.rays_cam is None or (roll_rad == 0 and pitch_rad == 0):
+        down, pitch nose up), mounted at mount_yaw_rad on the body: the level remap plus how
+        far each ray moves, computed on a coarse grid and upsampled (it is smooth)."""
+        if self.coarse is None or (roll_rad == 0 and pitch_rad == 0):
             return self.map1, self.map2
-        assert self.inside is not None and self.background_x is not None
-        assert self.background_y is not None
+        assert self.base_x is not None and self.base_y is not None and self.inside is not None
+        c = self.coarse
         turn = (_rot_z(-mount_yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad)
                 @ _rot_z(mount_yaw_rad))
-        map_x = self.background_x.copy()
-        map_y = self.background_y.copy()
-        kernel.tilted_maps(map_x, map_y, self.inside, self.rays_cam, turn, self.az0_rad,
-                           2.0 * math.pi / self.pano_shape[1], float(self.pano_shape[1]),
-                           self.el_max_rad, self.row_step_rad)
+        du = np.empty(c.shape, np.float32)
+        dv = np.empty(c.shape, np.float32)
+        kernel.tilt_deltas(du, dv, c.rays, c.az, c.el, turn, c.col_step, c.row_step)
+        h, w = self.base_x.shape
+        du_full = cv2.resize(du, (w, h), interpolation=cv2.INTER_LINEAR)
+        dv_full = cv2.resize(dv, (w, h), interpolation=cv2.INTER_LINEAR)
+        map_x = np.empty_like(self.base_x)
+        map_y = np.empty_like(self.base_y)
+        kernel.tilted_maps(map_x, map_y, self.base_x, self.base_y, self.inside, du_full,
+                           dv_full, float(self.pano_shape[1]))
         return map_x, map_y
+
+
+TILT_GRID_PX: Final = 4  # tilted maps: the rays' shifts are computed every 4th pixel
+
+
+@dataclass(frozen=True)
+class _CoarseRays:
+    """Camera-frame rays on a coarse pixel grid whose bilinear upsampling (cv2.resize) lands
+    on the frame's pixels; radii clamped to the annulus, so the shifts stay smooth across
+    its edges."""
+
+    shape: tuple[int, int]
+    rays: NDArray[np.float64]   # (3, n): forward, right, down
+    az: NDArray[np.float64]
+    el: NDArray[np.float64]
+    col_step: float
+    row_step: float
+
+    @classmethod
+    def of(cls, lens: LensModel, big: LensModel) -> _CoarseRays:
+        h, w = lens.image_height_px, lens.image_width_px
+        ch, cw = -(-h // TILT_GRID_PX), -(-w // TILT_GRID_PX)
+        # cv2.resize's pixel centres: coarse j sits at full-resolution (j + 0.5) * w / cw - 0.5
+        ys = (np.arange(ch) + 0.5) * (h / ch) - 0.5
+        xs = (np.arange(cw) + 0.5) * (w / cw) - 0.5
+        yy, xx = np.meshgrid(ys, xs, indexing="ij")
+        dx, dy = xx - lens.center_x_px, yy - lens.center_y_px
+        eps = 1e-6  # (a radius exactly on a rim may round to just outside it)
+        r = np.clip(np.hypot(dx, dy), lens.radius_inner_px + eps, lens.radius_outer_px - eps)
+        phi = np.arctan2(dy, dx)
+        az, el = lens.ray_from_pixel(lens.center_x_px + r * np.cos(phi),
+                                     lens.center_y_px + r * np.sin(phi))
+        assert np.all(np.isfinite(el)), "coarse rays must all lie on the mirror"
+        az, el = az.reshape(-1), el.reshape(-1)
+        rays = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)])
+        els = big.panorama_elevations_rad()
+        return cls(shape=(ch, cw), rays=np.ascontiguousarray(rays), az=az.copy(), el=el.copy(),
+                   col_step=2.0 * math.pi / big.output_cols,
+                   row_step=float(els[0] - els[1]))
 
 
 def _rot_x(a: float) -> NDArray[np.float64]:

@@ -476,3 +476,37 @@ def test_eval_views_render_under_the_conditions_and_key_the_cache_by_them(
     key = views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos)
     assert key == views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos, "clear")
     assert key != views_cache_key(landmarks, lens, origin, 1.89, "panorama", pos, "evening")
+
+
+@pytest.mark.parametrize("roll_deg, pitch_deg", [(3.0, -4.0), (-9.0, 8.0)])
+def test_tilted_maps_match_the_exact_rotation(landmarks: World, roll_deg: float,
+                                              pitch_deg: float) -> None:
+    """The remap's shifts come from a coarse grid, upsampled: against every mirror pixel's
+    ray turned exactly, within a small fraction of a panorama column or row."""
+    from homing.sitl.render import _rot_x, _rot_y, _rot_z
+
+    lens = default_lens(540).with_changes(yaw_offset_deg=20.0)
+    r = Renderer(landmarks, lens)
+    pose = CameraPose(*landmarks.nest_enu_m, 0.0, roll_rad=math.radians(roll_deg),
+                      pitch_rad=math.radians(pitch_deg))
+    maps = r._tilted_maps(pose)
+    mount = math.radians(20.0)
+    map_x, map_y = maps.maps_for(pose.roll_rad, pose.pitch_rad, mount)
+    yy, xx = np.mgrid[0:540, 0:540].astype(np.float64)
+    az, el = lens.ray_from_pixel(xx, yy)
+    inside = np.isfinite(el)
+    a, e = az[inside], el[inside]
+    turn = _rot_z(-mount) @ _rot_y(pose.pitch_rad) @ _rot_x(pose.roll_rad) @ _rot_z(mount)
+    d = turn @ np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
+    cols = maps.pano_shape[1]
+    el_max = math.atan(maps.rays.tan_el[0])
+    row_step = el_max - math.atan(maps.rays.tan_el[1])
+    u = np.mod((np.arctan2(d[1], d[0]) - maps.rays.rel_az[0]) / (2 * math.pi / cols), cols)
+    v = (el_max - np.arcsin(-d[2])) / row_step
+    du = np.abs(map_x[inside] - u)
+    du = np.minimum(du, cols - du)
+    dv = np.abs(map_y[inside] - v)
+    assert np.median(du) < 0.05 and np.quantile(du, 0.999) < 0.3 and du.max() < 0.6
+    assert np.median(dv) < 0.05 and dv.max() < 0.2
+    # and the lens background (inner disc, housing) stays where the level frame has it
+    assert np.array_equal(map_x[~inside], maps.base_x[~inside])
