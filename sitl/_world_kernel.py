@@ -39,7 +39,8 @@ C_E, C_N, C_RADIUS2, C_DETAIL = range(4)
 DETAIL_M = 70.0
 # sky parameter vector
 (S_SUN_E, S_SUN_N, S_SUN_U, S_SUN_AZ, S_SUN_EL, S_EXPOSURE, S_COVER, S_HAZE_M,
- S_CLOUD_H_M, S_CLOUD_TILE_M) = range(10)
+ S_CLOUD_H_M, S_CLOUD_TILE_M, S_DIRECT, S_AMBIENT, S_GLOW, S_GRAY) = range(14)
+S_LENGTH = 14  # S_DIRECT..S_GRAY: the conditions' sky kind (1, 1, 1, 0 = a clear sky)
 
 MACRO_SCALE = 2.0 / 255.0  # the ground map is uint8: 0..255 -> 0..2 (lit colours exceed 1)
 HORIZON_RGB = (0.80, 0.85, 0.90)
@@ -443,14 +444,25 @@ def _sky(el, sin_el, cos_el, az, sky, clouds, out3):
         shade = 0.85 + 0.15 * c
         for i in range(3):
             out3[i] += (CLOUD_RGB[i] * shade - out3[i]) * dens
+    gray = sky[S_GRAY]
+    if gray > 0.0:  # a hazy or overcast sky loses its blue
+        lum = 0.3 * out3[0] + 0.59 * out3[1] + 0.11 * out3[2]
+        for i in range(3):
+            out3[i] += (1.08 * lum - out3[i]) * gray
+    glow_k = sky[S_GLOW]
+    if glow_k <= 0.0:  # overcast: no sun disc, no glow
+        return
     cos_ang = sin_el * math.sin(sun_el) + cos_el * math.cos(sun_el) * math.cos(az - sun_az)
     ang = math.acos(min(max(cos_ang, -1.0), 1.0))
-    glow = 0.55 * math.exp(-ang / 0.06) + 0.18 * math.exp(-ang / 0.45)
+    if glow_k == 1.0:
+        glow = 0.55 * math.exp(-ang / 0.06) + 0.18 * math.exp(-ang / 0.45)
+    else:  # haze: a dimmer sun in a wider glow
+        glow = glow_k * (0.45 * math.exp(-ang / 0.1) + 0.3 * math.exp(-ang / 0.6))
     for i in range(3):
         out3[i] += glow * (1.0, 0.93, 0.75)[i]
     if ang < 0.0095:  # the sun's disc (0.55 degree across)
         for i in range(3):
-            out3[i] = 3.0
+            out3[i] = 3.0 if glow_k == 1.0 else 1.0 + 2.0 * glow_k
 
 
 def cull_table(prims):
@@ -514,6 +526,8 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
     sun_e, sun_n, sun_u = sky[S_SUN_E], sky[S_SUN_N], sky[S_SUN_U]
     exposure = sky[S_EXPOSURE]
     haze_m = sky[S_HAZE_M]
+    direct, ambient = sky[S_DIRECT], sky[S_AMBIENT]
+    plain = direct == 1.0 and ambient == 1.0  # a clear sky: today's expressions, bit for bit
     for c in range(az.shape[0]):
         de = math.sin(az[c])
         dn = math.cos(az[c])
@@ -570,7 +584,11 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
                         ang = math.atan2(ly, lx) + prims[p, P_NOISE]
                         lod = log_t + lod_pix + lod_bark
                         tex = bark[_mip(bark_side, bark_lv, ang * rad / 1.2, z / 4.0, lod)]
-                        light = 0.3 + 1.0 * lam + 0.1 * max(-nx * de - ny * dn, 0.0)
+                        if plain:
+                            light = 0.3 + 1.0 * lam + 0.1 * max(-nx * de - ny * dn, 0.0)
+                        else:
+                            light = (ambient * (0.3 + 0.1 * max(-nx * de - ny * dn, 0.0))
+                                     + direct * lam)
                         for i in range(3):
                             rgb[i] = prim_rgb[p, i] * light * (0.55 + 0.9 * tex)
                     else:
@@ -605,9 +623,15 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
                         if kind == FOLIAGE:
                             lam = max(nx * sun_e + ny * sun_n + nz * sun_u, 0.0)
                             # sky light from above, some bounced from the ground below
-                            light = (0.30 + 0.12 * nz + 1.0 * lam) * (0.55 + 0.45 * clump_n)
+                            if plain:
+                                light = (0.30 + 0.12 * nz + 1.0 * lam) * (0.55 + 0.45 * clump_n)
+                            else:
+                                light = ((ambient * (0.30 + 0.12 * nz) + direct * lam)
+                                         * (0.55 + 0.45 * clump_n))
                         else:  # the inside of a crown, seen through a gap or from within
                             light = 0.24 + 0.14 * clump_n
+                            if not plain:
+                                light *= ambient
                         var = 0.55 + 0.9 * leaf
                         for i in range(3):
                             rgb[i] = prim_rgb[p, i] * light * var
@@ -621,3 +645,65 @@ def render_columns(out, depth_out, kind_out, tan_el, sin_el, cos_el, az, cam_e, 
             for i in range(3):
                 v = rgb[2 - i] * exposure * 255.0
                 out[r, c, i] = 255 if v >= 255.0 else (0 if v <= 0.0 else int(v + 0.5))
+
+
+@_jit
+def tilt_deltas(du, dv, rays_cam, az_cam, el_cam, turn, col_step, row_step):
+    """On a coarse grid: how far (panorama columns du, rows dv) each ray rays_cam[:, k]
+    (forward, right, down; its camera-frame azimuth and elevation az_cam, el_cam) moves when
+    turned by the 3 x 3 `turn`. Small and smooth over the annulus (no seam at +-180 degrees),
+    so a bilinear upsampling of it is exact to well under a pixel."""
+    fu, fv = du.reshape(-1), dv.reshape(-1)
+    for k in range(rays_cam.shape[1]):
+        x, y, z = rays_cam[0, k], rays_cam[1, k], rays_cam[2, k]
+        dx = turn[0, 0] * x + turn[0, 1] * y + turn[0, 2] * z
+        dy = turn[1, 0] * x + turn[1, 1] * y + turn[1, 2] * z
+        dz = turn[2, 0] * x + turn[2, 1] * y + turn[2, 2] * z
+        d_az = math.atan2(dy, dx) - az_cam[k]
+        if d_az > math.pi:
+            d_az -= 2.0 * math.pi
+        elif d_az < -math.pi:
+            d_az += 2.0 * math.pi
+        fu[k] = d_az / col_step
+        fv[k] = (el_cam[k] - math.asin(min(max(-dz, -1.0), 1.0))) / row_step
+
+
+@_jit
+def tilted_maps(map_x, map_y, base_x, base_y, inside, du, dv, cols):
+    """map = base + (du, dv) on the mirror's pixels (inside != 0), the column wrapped into
+    [0, cols); elsewhere base (the lens background)."""
+    h, w = base_x.shape[0], base_x.shape[1]
+    for y in range(h):
+        for x in range(w):
+            if inside[y, x]:
+                u = base_x[y, x] + du[y, x]
+                if u < 0.0:
+                    u += cols
+                elif u >= cols:
+                    u -= cols
+                map_x[y, x] = u
+                map_y[y, x] = base_y[y, x] + dv[y, x]
+            else:
+                map_x[y, x] = base_x[y, x]
+                map_y[y, x] = base_y[y, x]
+
+
+@_jit
+def sensor_pass(frame, gain, flare, gain_k, noise, sigma, out):
+    """out = round((frame * gain + flare) * gain_k + sigma * noise), clipped to 0..255, in one
+    pass: frame, out (h, w, 3) uint8; gain (h, w) float32 (exposure x vignetting); flare
+    (h, w, 3) float32 or empty; noise (h, >= 3w) float32 window or empty."""
+    h, w = frame.shape[0], frame.shape[1]
+    with_flare = flare.shape[0] > 0
+    with_noise = noise.shape[0] > 0 and sigma > 0.0
+    for y in range(h):
+        for x in range(w):
+            g = gain[y, x]
+            for c in range(3):
+                v = frame[y, x, c] * g
+                if with_flare:
+                    v += flare[y, x, c]
+                v *= gain_k
+                if with_noise:
+                    v += sigma * noise[y, 3 * x + c]
+                out[y, x, c] = 255 if v >= 254.5 else (0 if v < 0.5 else int(v + 0.5))
