@@ -1,5 +1,6 @@
-"""One look: raw frame -> gray -> panorama -> (normalise + infer, in the engine) -> relative
-home angle and confidence -> absolute home bearing, with the time of every stage.
+"""One look: raw frame -> gray (only the window the unwarp reads) -> panorama -> (normalise +
+infer, in the engine) -> relative home angle and confidence -> absolute home bearing, with the
+time of every stage ("gray": frame check + window conversion, "unwarp": the remap, "infer").
 
 The engine is called with the full-size calibration (its metadata names that calibration's
 hash); the unwarper may use a reduced copy of it when frames are decoded at reduced size
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from homing.deploy.conventions import gaze_yaw_rad, homing_step
 from homing.deploy.lens import LensModel
-from homing.deploy.unwarp import Unwarper, to_gray
+from homing.deploy.unwarp import Unwarper
 
 
 class InferenceLike(Protocol):
@@ -73,9 +74,10 @@ class Pipeline:
                  ) -> NDArray[np.uint8]:
         t0 = time.perf_counter()
         self._unwarper.check_frame(image)
-        gray = to_gray(image)
+        # only the window the unwarp reads is converted (a BGR frame's corners never are)
+        window = self._unwarper.window_gray(image)
         t1 = time.perf_counter()
-        pano = self._unwarper(gray)
+        pano = self._unwarper.remap(window)
         t2 = time.perf_counter()
         if timings_ms is not None:
             timings_ms["gray"] = (t1 - t0) * 1e3

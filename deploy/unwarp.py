@@ -72,11 +72,20 @@ class Unwarper:
                 f"{expected[1]} x {expected[0]}: recalibrate or fix the camera mode"
             )
 
+    def window_gray(self, frame: NDArray) -> NDArray[np.uint8]:
+        """The gray window of a checked gray or BGR frame that `remap` reads (a view of a
+        gray frame; the conversion of that window alone for a BGR one)."""
+        return to_gray(frame[self._window])
+
+    def remap(self, window: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """`window_gray`'s window -> uint8 (rows, cols) panorama."""
+        return cv2.remap(window, self._map1, self._map2, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
     def __call__(self, frame: NDArray) -> NDArray[np.uint8]:
         """uint8 gray or BGR raw frame -> uint8 (rows, cols) panorama."""
         self.check_frame(frame)
-        return cv2.remap(to_gray(frame[self._window]), self._map1, self._map2,
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return self.remap(self.window_gray(frame))
 
 
 def tap_window(map1: NDArray[np.int16], width_px: int, height_px: int

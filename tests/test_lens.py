@@ -164,6 +164,22 @@ def test_unwarp_of_bgr_equals_unwarp_of_gray() -> None:
     np.testing.assert_array_equal(unwarp(bgr), unwarp(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)))
 
 
+@pytest.mark.parametrize("lens", [*LENSES, LensModel(640, 480, 300.0, 250.0, 110.0, 229.0)])
+def test_pipeline_panorama_of_bgr_is_the_unwarp_of_the_whole_gray_frame(lens: LensModel) -> None:
+    """The pipeline converts only the window the unwarp reads; bit-identical to converting the
+    whole frame first (the last lens's annulus reaches the frame's edge: border taps agree)."""
+    import cv2
+
+    from homing.deploy.pipeline import Pipeline
+
+    bgr = np.dstack([_textured_frame(lens, s) for s in (4, 5, 6)])
+    whole_gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    pano = Pipeline(lens, engine=None).panorama(bgr, timings := {})  # type: ignore[arg-type]
+    np.testing.assert_array_equal(pano, Unwarper(lens)(whole_gray))
+    np.testing.assert_array_equal(pano, Unwarper(lens)(bgr))
+    assert set(timings) == {"gray", "unwarp"}
+
+
 def test_unwarp_puts_a_marked_azimuth_where_the_conventions_say() -> None:
     """A bright spoke painted at 30 degrees clockwise of forward lands at column 900 + 150."""
     lens = LENSES[0]
