@@ -14,8 +14,10 @@ Figures (median and p99 over STEPS frames, ms unless named):
   onboard_unwarp_ms        fixed-point remap to 201 x 1800
   onboard_infer_ms         normalise + ONNX inference (InferenceEngine, 1 thread)
   onboard_send_ms          bearing + homing_step + MavlinkLink.goto (safety rules, encode, send)
-  onboard_step_ms          the frame in memory, decoded -> setpoint sent (gray + unwarp +
-                           infer + send): the goal is <= 3 ms median
+  onboard_step_sitl_ms     the frame in memory, decoded -> setpoint sent (gray + unwarp +
+                           infer + send) of a gray SITL frame (named onboard_step_ms before
+                           issue 14: that name is now bench_step.py's figure, a 1080 px BGR
+                           frame -> StepPlan in memory)
   onboard_step_with_decode_ms   the same from the JPEG bytes
   onboard_frame_age_ms     capture (the SITL's stamp) -> setpoint sent: includes the SITL's
                            JPEG encoding and the HTTP stream
@@ -200,7 +202,8 @@ def run() -> dict[str, dict]:
     with homing_setup("bench-onboard-") as (sitl, folder, model, vehicle):
         stages = _stages(sitl, model, vehicle)
         cpu = run_onboard(sitl, model, folder, "cpu", "--status-rate", "0")
-    figures = {f"onboard_{k}_ms": figure(v) for k, v in stages.items()}
+    figures = {f"onboard_{'step_sitl' if k == 'step' else k}_ms": figure(v)
+               for k, v in stages.items()}
     figures["onboard_cpu_pct"] = figure([cpu["cpu_pct"]], unit="%")
     figures["onboard_looks_per_s"] = figure([cpu["looks_per_s"]], unit="1/s")
     return figures

@@ -1,0 +1,170 @@
+"""One onboard homing step in memory: a 1080 px BGR frame -> StepPlan (the setpoint), no
+decode, no SITL, no MAVLink: what the controller runs per look (deploy/controller.py).
+
+    .venv/bin/python bench/run.py step
+
+Setup: the forest world (seed 1) rendered through the 1080 px SITL lens at 1 m from the nest
+(a real BGR donut frame); a BearingNet with seeded random weights (the speed does not depend
+on them) exported in-process by train.export as int8 in its default scheme (what `make demo`
+ships); InferenceEngine(threads=1); OpenCV on one thread (cv2.setNumThreads(1)) unless named.
+A step is telemetry_refusal -> Pipeline.look -> step_origin -> decide_look (arrival test over
+a full window of earlier looks, which says "not home") -> StepPlan, as the controller does it.
+Calls of the figures compared with each other are interleaved, one of each per round, so that
+the shared machine's load falls on all of them alike.
+
+Figures (median and p99 over ROUNDS rounds, ms; issue 14's goals: <= 2.5 ms at one gaze,
+<= 4 ms at K gazes):
+  onboard_step_ms              the step at one gaze; baseline: the sum of its stages' medians
+                               (gray + unwarp + infer + decide), same run
+  onboard_step_whole_gray_ms   the path before issue 14's pipeline change, same run: the whole
+                               BGR frame converted to gray, then the same step
+  onboard_step_k9_ms           the step as a multi-gaze look of K = 9 (engine.infer_gazes)
+  onboard_step_cv2_threads_ms  the step with OpenCV's default thread count (what
+                               homing-onboard runs with: it does not set one), here
+                               cv2.getNumberOfCPUs() threads for the unwarp
+  onboard_step_gray_ms, onboard_step_unwarp_ms, onboard_step_infer_ms: the stages of
+                               onboard_step_ms (Look.timings_ms: gray = frame check + the
+                               window's conversion, unwarp = the remap)
+  onboard_step_decide_ms       telemetry_refusal + step_origin + decide_look + StepPlan
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from _timing import figure
+
+from homing.deploy.controller import ControllerConfig
+from homing.deploy.decisions import (
+    LookHistory,
+    StepPlan,
+    decide_look,
+    step_origin,
+    telemetry_refusal,
+)
+from homing.deploy.engine import InferenceEngine
+from homing.deploy.pipeline import Look, Pipeline
+from homing.deploy.unwarp import to_gray
+from homing.sitl.render import CameraPose, Renderer, default_lens
+from homing.sitl.world import build_world
+from homing.train.export import export_onnx
+from homing.train.model import BearingNet
+
+ROUNDS = 400
+WARMUP = 20
+GAZES = 9
+CFG = ControllerConfig(min_confidence=0.0)  # random weights: every look is a step
+
+
+@dataclass(frozen=True)
+class _Telemetry:
+    """A fresh GUIDED telemetry snapshot (decisions.TelemetryLike)."""
+
+    north_m: float = 1.0
+    east_m: float = 0.0
+    down_m: float = -1.9
+    yaw_rad: float = 0.3
+    mode: str = "GUIDED"
+    armed: bool = True
+    origin_known: bool = True
+    position_age_s: float = 0.05
+    link_ok: bool = True
+
+
+def _history() -> LookHistory:
+    """A full arrival window but one of looks 1 m apart: the test runs and says not home."""
+    n = CFG.arrival.window - 1
+    return LookHistory([(float(i), 0.0) for i in range(n)], [0.0] * n, [0.5] * n)
+
+
+def _decide(look: Look, tel: _Telemetry, history: LookHistory) -> StepPlan:
+    if telemetry_refusal(tel, CFG.max_position_age_s) is not None:
+        raise RuntimeError("telemetry refused")
+    origin, _ = step_origin((tel.north_m, tel.east_m), (tel.north_m, tel.east_m - 0.02),
+                            CFG.step_origin_tol_m)
+    decided = decide_look(look, tel.north_m, tel.east_m, history, CFG, origin)
+    for values in (history.points_ne, history.bearings_rad, history.confidences):
+        del values[-1]  # this look: the next step sees the same window
+    if decided.plan is None:
+        raise RuntimeError(f"the look was not a step: {decided}")
+    return decided.plan
+
+
+def _model(lens, folder: Path) -> Path:
+    torch.manual_seed(0)
+    state = {k: v.detach().numpy() for k, v in BearingNet().state_dict().items()}
+    path = folder / "int8.onnx"
+    export_onnx(state, lens, path, dataset=None, training={"source": "bench"}, int8=True)
+    return path
+
+
+def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
+    for _ in range(WARMUP):
+        for fn in fns.values():
+            fn()
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[key].append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def run() -> dict[str, dict]:
+    torch.set_num_threads(1)
+    cv2_default = cv2.getNumThreads()
+    world = build_world("forest", seed=1)
+    lens = default_lens(1080)
+    frame = Renderer(world, lens).raw(CameraPose(world.nest_enu_m[0] + 1.0,
+                                                 world.nest_enu_m[1], 0.3))
+    tel = _Telemetry()
+    with tempfile.TemporaryDirectory() as tmp:
+        engine = InferenceEngine(_model(lens, Path(tmp)), lens, threads=1)
+    one, many = Pipeline(lens, engine), Pipeline(lens, engine, gazes=GAZES)
+    history = _history()
+    stages: dict[str, list[float]] = {"gray": [], "unwarp": [], "infer": [], "decide": []}
+
+    def step(pipeline: Pipeline = one, image: np.ndarray = frame, record: bool = False) -> None:
+        look = pipeline.look(image, tel.yaw_rad)
+        t0 = time.perf_counter()
+        _decide(look, tel, history)
+        if record:
+            for key in ("gray", "unwarp", "infer"):
+                stages[key].append(look.timings_ms[key])
+            stages["decide"].append((time.perf_counter() - t0) * 1e3)
+
+    def with_cv2_threads() -> None:
+        cv2.setNumThreads(cv2_default)
+        try:
+            step()
+        finally:
+            cv2.setNumThreads(1)
+
+    cv2.setNumThreads(1)
+    try:
+        times = _interleaved({
+            "step": lambda: step(record=True),
+            "whole_gray": lambda: step(image=to_gray(frame)),
+            "k9": lambda: step(many),
+            "cv2_threads": with_cv2_threads,
+        }, ROUNDS)
+    finally:
+        cv2.setNumThreads(cv2_default)
+    stage_fig = {k: figure(v[-ROUNDS:]) for k, v in stages.items()}
+    step_fig = figure(times["step"], baseline=math.fsum(f["median"] for f in stage_fig.values()))
+    return {
+        "onboard_step_ms": step_fig,
+        "onboard_step_whole_gray_ms": figure(times["whole_gray"]),
+        f"onboard_step_k{GAZES}_ms": figure(times["k9"]),
+        "onboard_step_cv2_threads_ms": figure(times["cv2_threads"]),
+        **{f"onboard_step_{k}_ms": f for k, f in stage_fig.items()},
+    }
