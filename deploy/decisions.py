@@ -129,14 +129,18 @@ def arrival(points_ne: Sequence[tuple[float, float]], bearings_rad: Sequence[flo
     n = test.window
     if min(len(points_ne), len(bearings_rad), len(confidences)) < n:
         return None
-    pts = np.asarray(points_ne[-n:], dtype=np.float64)
-    spread = float(np.max(np.hypot(*(pts - pts.mean(axis=0)).T)))
-    b = np.asarray(bearings_rad[-n:], dtype=np.float64)
-    c = np.asarray(confidences[-n:], dtype=np.float64)
-    mean = float(np.hypot((c * np.cos(b)).mean(), (c * np.sin(b)).mean()))
+    # Python floats: for a window of a few looks, numpy's per-call cost (about 30 us for
+    # these dozen calls) is most of the homing step's decision time
+    pts = [(float(p[0]), float(p[1])) for p in points_ne[-n:]]
+    centre_n, centre_e = math.fsum(p[0] for p in pts) / n, math.fsum(p[1] for p in pts) / n
+    spread = max(math.hypot(p[0] - centre_n, p[1] - centre_e) for p in pts)
+    bc = list(zip(bearings_rad[-n:], confidences[-n:], strict=True))
+    mean = math.hypot(math.fsum(c * math.cos(b) for b, c in bc) / n,
+                      math.fsum(c * math.sin(b) for b, c in bc) / n)
     if spread <= test.radius_m and mean <= test.max_mean_vector:
+        confidence = math.fsum(c for _, c in bc) / n
         return (f"home: last {n} looks within {spread:.2f} m, home vectors cancel "
-                f"(mean {mean:.2f}, confidence {c.mean():.2f})")
+                f"(mean {mean:.2f}, confidence {confidence:.2f})")
     return None
 
 
