@@ -69,6 +69,7 @@ from homing.train.onnx_graph import (
     OUTPUT_NAME,
     GraphError,
     bearing_graph,
+    gate_gaze_path,
 )
 
 FP32_TOLERANCE: Final = 1e-5      # max |onnx - torch| over every output of every view
@@ -458,6 +459,9 @@ def export_onnx(state: dict[str, NDArray[np.float32]], lens: LensModel, out: Pat
         q = quantize_weights_only(fp32, layers)
     else:
         q = quantize(fp32, views, layers)
+    # what is evaluated is what is written: the gaze path behind its If (onnx_graph.py)
+    fp32 = gate_gaze_path(fp32)
+    q = None if q is None else gate_gaze_path(q)
     figures = evaluate(torch_model(state), fp32, q, views)
     if not figures.output_abs_max <= FP32_TOLERANCE:
         raise ExportError(f"fp32 graph differs from torch by {figures.output_abs_max:.3g} "

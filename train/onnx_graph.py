@@ -244,3 +244,49 @@ def bearing_graph(state: Mapping[str, NDArray], name: str = "BearingNet") -> onn
     model.ir_version = IR_VERSION
     onnx.checker.check_model(model, full_check=True)
     return model
+
+
+GATE_NODE: Final = "g_gate"  # names start with g_: the gaze path's (as tests strip it)
+
+
+def gate_gaze_path(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of a `bearing_graph` model (fp32 or quantized) in which the nodes that only
+    GAZE_OUTPUT_NAME needs run inside an If on `gaze_panorama` holding a view (G > 0); else
+    the output is an empty (0, 2), as the flat graph gives for G = 0. Checked with
+    onnx.checker."""
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    graph = out.graph
+    if any(n.op_type == "If" for n in graph.node):
+        raise GraphError("the gaze path is gated already")
+    producer = {o: n for n in graph.node for o in n.output}
+    needed, stack = set(), [OUTPUT_NAME]
+    while stack:  # every node the single path's output depends on
+        node = producer.get(stack.pop())
+        if node is not None and id(node) not in needed:
+            needed.add(id(node))
+            stack.extend(node.input)
+    main = [n for n in graph.node if id(n) in needed]
+    gaze = [n for n in graph.node if id(n) not in needed]
+    inner = "g_gaze_vectors_then"
+    last = next(n for n in gaze if GAZE_OUTPUT_NAME in n.output)
+    last.output[list(last.output).index(GAZE_OUTPUT_NAME)] = inner
+    vector = helper.make_tensor_value_info
+    then_branch = helper.make_graph(gaze, "gaze_path", [],
+                                    [vector(inner, TensorProto.FLOAT, ["K", 2])])
+    empty = numpy_helper.from_array(np.zeros((0, 2), np.float32), "g_no_gazes")
+    else_branch = helper.make_graph(
+        [helper.make_node("Constant", [], ["g_no_gazes"], value=empty, name="g_no_gazes")],
+        "no_gazes", [], [vector("g_no_gazes", TensorProto.FLOAT, [0, 2])])
+    graph.initializer.append(numpy_helper.from_array(_i64(0), "g_gate_zero"))
+    n = helper.make_node
+    gate = [
+        n("Shape", [GAZE_PANORAMA_NAME], ["g_gate_views"], start=0, end=1, name="g_gate_views"),
+        n("Greater", ["g_gate_views", "g_gate_zero"], ["g_gate_any"], name="g_gate_any"),
+        n("If", ["g_gate_any"], [GAZE_OUTPUT_NAME], then_branch=then_branch,
+          else_branch=else_branch, name=GATE_NODE),
+    ]
+    del graph.node[:]
+    graph.node.extend(main + gate)
+    onnx.checker.check_model(out, full_check=True)
+    return out
