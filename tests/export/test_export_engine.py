@@ -27,7 +27,16 @@ from homing.deploy.engine import (
 from homing.deploy.formats.calib import calibration_hash, hashed_fields
 from homing.train.dataset import PanoramaDataset
 from homing.train.export import GOALS, torch_model
-from homing.train.onnx_graph import INPUT_NAME, OUTPUT_NAME, bearing_graph
+from homing.train.onnx_graph import (
+    GAZE_INPUT_NAME,
+    GAZE_OUTPUT_NAME,
+    GAZE_PANORAMA_NAME,
+    INPUT_NAME,
+    OUTPUT_NAME,
+    GraphError,
+    bearing_graph,
+    gate_gaze_path,
+)
 
 
 def _torch_out(state: dict, views: np.ndarray) -> np.ndarray:
@@ -51,6 +60,30 @@ def test_fp32_graph_equals_torch_within_1e5(dataset, trained_state) -> None:
         assert np.abs(ours - _torch_out(trained_state, batch)).max() <= 1e-5
     one = session.run([OUTPUT_NAME], {INPUT_NAME: views[3:4]})[0]
     np.testing.assert_array_equal(one[0], session.run([OUTPUT_NAME], {INPUT_NAME: views})[0][3])
+
+
+def test_the_gated_gaze_path_changes_no_output(dataset, trained_state) -> None:
+    """gate_gaze_path (what export writes) leaves the single path bit for bit and the gaze
+    path within float rounding; a single look runs none of the gaze path's nodes."""
+    flat = bearing_graph(trained_state)
+    gated = gate_gaze_path(flat)
+    single = [n.name for n in flat.graph.node if not n.name.startswith("g_")
+              and n.name != "fc1_gazes"]
+    assert [n.name for n in gated.graph.node] == [*single, "g_gate_views", "g_gate_any",
+                                                  "g_gate"]
+    flat_s, gated_s = (open_session(m.SerializeToString()) for m in (flat, gated))
+    views = _views(dataset)[:3]
+    no_views = np.empty((0, *views.shape[1:]), np.uint8)
+    shifts = np.arange(0, 450, 50, dtype=np.int64)
+    for session in (flat_s, gated_s):
+        assert session.run([GAZE_OUTPUT_NAME], {INPUT_NAME: views})[0].shape == (0, 2)
+    np.testing.assert_array_equal(*(s.run([OUTPUT_NAME], {INPUT_NAME: views})[0]
+                                    for s in (flat_s, gated_s)))
+    gazes = [s.run([GAZE_OUTPUT_NAME], {INPUT_NAME: no_views, GAZE_PANORAMA_NAME: views[:1],
+                                        GAZE_INPUT_NAME: shifts})[0] for s in (flat_s, gated_s)]
+    assert gazes[0].shape == (9, 2) and np.abs(gazes[0] - gazes[1]).max() <= 1e-6
+    with pytest.raises(GraphError, match="gated already"):
+        gate_gaze_path(gated)
 
 
 def test_graph_is_valid_onnx_of_opset_18_with_uint8_input(trained_state) -> None:
