@@ -10,7 +10,10 @@ threads=1)`; torch eager with torch.set_num_threads(1) on the same panorama, in 
 
 Figures (median and p99 over REPEAT calls, ms):
   infer_fp32_ms            InferenceEngine.infer, fp32 model (baseline: torch eager, uint8 ->
-                           float / 255 -> BearingNet)
+                           float / 255 -> BearingNet); timed interleaved with:
+  infer_fp32_ungated_ms    the same weights in the graph before issue 14's gate: the gaze
+                           path's nodes outside an If, run on an empty batch by every single
+                           look (baseline: infer_fp32_ms, so the ratio is the gate's saving)
   infer_int8_ms            the same, int8 model (baseline: torch eager)
   infer_fp32_traced_ms     onnxruntime on torch.onnx.export's graph of the same network, with
                            the engine's session options (baseline: torch eager): the
@@ -49,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _timing import figure, time_ms
+from _timing import figure, interleaved_ms, time_ms
 
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
 from homing.deploy.engine import InferenceEngine, gaze_views, open_session
@@ -60,6 +63,7 @@ from homing.sitl.world import build_world
 from homing.train.dataset import PanoramaDataset
 from homing.train.export import export_onnx
 from homing.train.model import FEATURE_SHAPE, INPUT_SHAPE, BearingNet
+from homing.train.onnx_graph import bearing_graph
 from homing.train.training import PRESETS, TrainConfig, train
 
 REPEAT = 2000
@@ -124,6 +128,17 @@ def gaze_pairs(engine: InferenceEngine, pano: np.ndarray, k: int) -> tuple[list,
     return one, many
 
 
+def _ungated(gated: Path, state: dict[str, np.ndarray]) -> Path:
+    """The exported fp32 model's file with the graph before the gate (flat bearing_graph)."""
+    import onnx
+
+    flat = bearing_graph(state)
+    flat.metadata_props.extend(onnx.load(gated).metadata_props)
+    out = gated.with_name("ungated.onnx")
+    onnx.save(flat, out)
+    return out
+
+
 def cpu_ms(fn, repeat: int) -> list[float]:
     """Process CPU time of `fn()` in ms (immune to other processes preempting this one)."""
     return time_ms(fn, repeat, warmup=20, clock=time.process_time)
@@ -178,10 +193,15 @@ def run() -> dict[str, dict]:
                         int8=int8, calib_samples=64, eval_gaze_step_deg=60)
         torch_ms = time_ms(torch_eager, REPEAT // 4, warmup=20)
         base = float(np.median(torch_ms))
-        for name, path in paths.items():
-            engine = InferenceEngine(path, lens, threads=1)
-            results[f"infer_{name}_ms"] = figure(time_ms(lambda e=engine: e.infer(pano), REPEAT,
-                                                         warmup=100), "ms", base)
+        paths["ungated"] = _ungated(paths["fp32"], state)
+        engines = {name: InferenceEngine(path, lens, threads=1) for name, path in paths.items()}
+        times = interleaved_ms({name: (lambda e=e: e.infer(pano)) for name, e in engines.items()},
+                            REPEAT, warmup=100)
+        for name in ("fp32", "int8"):
+            results[f"infer_{name}_ms"] = figure(times[name], "ms", base)
+        results["infer_fp32_ungated_ms"] = figure(times["ungated"], "ms",
+                                                  results["infer_fp32_ms"]["median"])
+        del paths["ungated"]
         session = open_session(_traced(state))
         name = session.get_inputs()[0].name
 

@@ -33,14 +33,13 @@ from __future__ import annotations
 import math
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from _timing import figure
+from _timing import figure, interleaved_ms
 
 from homing.deploy.controller import ControllerConfig
 from homing.deploy.decisions import (
@@ -106,19 +105,6 @@ def _model(lens, folder: Path) -> Path:
     return path
 
 
-def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
-    for _ in range(WARMUP):
-        for fn in fns.values():
-            fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for key, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[key].append((time.perf_counter() - t0) * 1e3)
-    return out
-
-
 def run() -> dict[str, dict]:
     torch.set_num_threads(1)
     cv2_default = cv2.getNumThreads()
@@ -151,12 +137,12 @@ def run() -> dict[str, dict]:
 
     cv2.setNumThreads(1)
     try:
-        times = _interleaved({
+        times = interleaved_ms({
             "step": lambda: step(record=True),
             "whole_gray": lambda: step(image=to_gray(frame)),
             "k9": lambda: step(many),
             "cv2_threads": with_cv2_threads,
-        }, ROUNDS)
+        }, ROUNDS, WARMUP)
     finally:
         cv2.setNumThreads(cv2_default)
     stage_fig = {k: figure(v[-ROUNDS:]) for k, v in stages.items()}

@@ -17,6 +17,11 @@ Figures (goal for unwarp_1080_ms: at most 1 ms on this machine):
   unwarp_1080_whole_frame_ms  the path before issue 14, same run: the whole BGR frame to gray,
                           then the same remap (Unwarper now converts only the window its taps
                           reach; the panoramas are bit-identical)
+  unwarp_1080_cv2_threads_ms  unwarp_1080_ms with OpenCV's default thread count (what
+                          homing-onboard runs with: it sets none), cv2.getNumberOfCPUs()
+  unwarp_1080_float_maps_max_levels  parity of the float32 maps with the fixed-point ones on
+                          this (noise) frame: the largest difference, grey levels (the reason
+                          the fixed-point maps stay, see deploy/unwarp.py)
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ LENS = LensModel(1080, 1080, 539.5, 539.5, 211.0, 422.0)
 
 
 def run() -> dict[str, dict]:
+    default_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     rng = np.random.default_rng(0)
     bgr = rng.integers(0, 256, (1080, 1080, 3), dtype=np.uint8)
@@ -46,7 +52,14 @@ def run() -> dict[str, dict]:
     h, w = gray.shape
     flat = (np.clip(np.rint(map_y), 0, h - 1).astype(np.intp) * w
             + np.clip(np.rint(map_x), 0, w - 1).astype(np.intp))
+    float_maps = cv2.remap(gray, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    levels = np.abs(float_maps.astype(int) - unwarp(gray).astype(int)).max()
+    cv2.setNumThreads(default_threads)
+    threaded = figure(time_ms(lambda: unwarp(bgr), REPEAT, warmup=10))
+    cv2.setNumThreads(1)
     return {
+        "unwarp_1080_cv2_threads_ms": threaded,
+        "unwarp_1080_float_maps_max_levels": figure([float(levels)], "level"),
         "unwarp_1080_ms": figure(time_ms(lambda: unwarp(bgr), REPEAT, warmup=10),
                                  baseline=naive["median"]),
         "unwarp_1080_gray_ms": figure(time_ms(lambda: unwarp(gray), REPEAT, warmup=10)),

@@ -10,7 +10,8 @@ median: how many times faster than the baseline), with the load average before a
 that every figure compared is from one run. A module's own output (libraries' warnings and
 progress, a child's chatter) is kept out of the table: it is shown only when the module fails.
 results.json keeps earlier figures of modules not run this time; each figure carries the
-`run` (UTC start time) that measured it.
+`run` (UTC start time) that measured it. OpenCV's and torch's thread counts are reset to their
+defaults before each module (a module sets its own).
 
 bench_counts.py is the one module that does not time: it counts the frame path's multiply-adds
 and bytes (count_*) and derives the Raspberry Pi 4 estimate from them (pi4_*_ms).
@@ -27,7 +28,7 @@ import tempfile
 import time
 import traceback
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -74,6 +75,21 @@ def _tail(log, lines: int) -> str:
     return "\n".join("   | " + line for line in text[-lines:])
 
 
+def _thread_settings() -> list[tuple[Callable[[int], None], int]]:
+    """(setter, default) of the libraries whose thread count a module may set
+    (cv2.setNumThreads, torch.set_num_threads): restored after each module, so that no
+    figure depends on which modules ran before it."""
+    out = []
+    for name, get, put in (("cv2", "getNumThreads", "setNumThreads"),
+                           ("torch", "get_num_threads", "set_num_threads")):
+        try:
+            lib = importlib.import_module(name)
+        except ImportError:
+            continue
+        out.append((getattr(lib, put), getattr(lib, get)()))
+    return out
+
+
 def _load_average() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
@@ -104,7 +120,10 @@ def main(argv: list[str]) -> int:
     load_before = _load_average()
     this_run: dict[str, dict] = {}
     failed = []
+    threads = _thread_settings()
     for path in paths:
+        for put, default in threads:
+            put(default)
         print(f"== {path.stem}", end=" ", flush=True)
         t0 = time.perf_counter()
         with _captured() as log:

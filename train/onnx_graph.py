@@ -158,8 +158,12 @@ def _gaze_path() -> tuple[dict[str, NDArray], list[onnx.NodeProto]]:
         n("Unsqueeze", [GAZE_INPUT_NAME, "axis_1"], ["g_shifts_col"], name="g_shifts_col"),
         n("Add", ["g_shifts_col", "g_feature_cols"], ["g_cols_unwrapped"], name="g_cols"),
         n("Mod", ["g_cols_unwrapped", "g_conv1_cols"], ["g_cols_idx"], name="g_cols_mod"),
-        n("Gather", ["g_act2", "g_cols_idx"], ["g_act2_k"], axis=3, name="g_gather_gazes"),
-        n("Transpose", ["g_act2_k"], ["g_act2_kn"], perm=[3, 0, 1, 2, 4], name="g_gazes_first"),
+        # columns first, so that each gathered index copies a run of 4 x 12 floats: a Gather
+        # along the last axis copies single floats (0.38 ms of a 9-gaze look's 0.98 ms; the
+        # look takes 0.60 ms this way, same outputs bit for bit; thread time, issue 14)
+        n("Transpose", ["g_act2"], ["g_act2_cols"], perm=[3, 0, 1, 2], name="g_cols_first"),
+        n("Gather", ["g_act2_cols", "g_cols_idx"], ["g_act2_k"], axis=0, name="g_gather_gazes"),
+        n("Transpose", ["g_act2_k"], ["g_act2_kn"], perm=[0, 2, 3, 4, 1], name="g_gazes_first"),
         n("Reshape", ["g_act2_kn", "flat_shape"], ["g_features"], name="g_flatten"),
         n("Gemm", ["g_features", "fc1_w", "fc1_b"], ["g_fc1_out"], transB=1,
           name=FC1_GAZES_NODE),
