@@ -36,17 +36,18 @@ def time_ms(fn: Callable[[], object], repeat: int, warmup: int = 1,
     return out
 
 
-def interleaved_ms(fns: dict[str, Callable[[], object]], repeat: int,
-                   warmup: int = 1) -> dict[str, list[float]]:
-    """Wall times (ms) of each function, one call of each per round, so that a shared
-    machine's load falls on all of them alike: figures to compare within one run."""
+def interleaved_ms(fns: dict[str, Callable[[], object]], repeat: int, warmup: int = 1,
+                   clock: Callable[[], float] = time.perf_counter) -> dict[str, list[float]]:
+    """Times (ms; wall, or e.g. clock=time.thread_time) of each function, one call of each
+    per round, so that a shared machine's load falls on all of them alike: figures to
+    compare within one run."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     out: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeat):
         for key, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            out[key].append((time.perf_counter() - t0) * 1e3)
+            out[key].append((clock() - t0) * 1e3)
     return out

@@ -5,7 +5,9 @@ figure is derived from the shapes the code uses, so a change of lens, unwarp or 
     .venv/bin/python bench/run.py counts
 
 Stages (one 1080 x 1080 BGR frame, bench_unwarp's lens, one gaze):
-  gray     to_gray: BGR -> gray over the whole frame (3 multiply-adds per pixel)
+  gray     to_gray: BGR -> gray over the window the remap reads (Unwarper.window_gray, what
+           the pipeline converts since issue 14: 847 x 847 of the 1080 x 1080 frame here;
+           3 multiply-adds per pixel)
   unwarp   cv2.remap, INTER_LINEAR on the CV_16SC2 maps: 4 taps per panorama pixel; the
            traffic is the maps, the panorama and the 64-byte source lines the taps touch
   unwarp_bgr_direct  the alternative the issue names: remap the colour frame straight into a
@@ -193,7 +195,9 @@ def pi4_ms(count: Count, core: Core = PI4) -> float:
 def stage_counts() -> dict[str, Count]:
     unwarp = Unwarper(LENS)
     remap, remap_bgr = unwarp_counts(unwarp)
-    stages = {"gray": gray_count(LENS.image_height_px, LENS.image_width_px),
+    rows, cols = unwarp.window_gray(np.empty((LENS.image_height_px, LENS.image_width_px),
+                                             np.uint8)).shape
+    stages = {"gray": gray_count(rows, cols),
               "unwarp": remap, "unwarp_bgr_direct": remap_bgr}
     stages.update(graph_counts(bearing_graph(_random_state())))
     return stages

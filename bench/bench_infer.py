@@ -14,6 +14,8 @@ Figures (median and p99 over REPEAT calls, ms):
   infer_fp32_ungated_ms    the same weights in the graph before issue 14's gate: the gaze
                            path's nodes outside an If, run on an empty batch by every single
                            look (baseline: infer_fp32_ms, so the ratio is the gate's saving)
+  infer_fp32_gated_cpu_ms, infer_fp32_ungated_cpu_ms: that pair again in thread CPU time
+                           (time.thread_time, interleaved)
   infer_int8_ms            the same, int8 model (baseline: torch eager)
   infer_fp32_traced_ms     onnxruntime on torch.onnx.export's graph of the same network, with
                            the engine's session options (baseline: torch eager): the
@@ -201,6 +203,11 @@ def run() -> dict[str, dict]:
             results[f"infer_{name}_ms"] = figure(times[name], "ms", base)
         results["infer_fp32_ungated_ms"] = figure(times["ungated"], "ms",
                                                   results["infer_fp32_ms"]["median"])
+        pair = {name: (lambda e=engines[name]: e.infer(pano)) for name in ("fp32", "ungated")}
+        cpu_pair = interleaved_ms(pair, REPEAT, warmup=100, clock=time.thread_time)
+        results["infer_fp32_gated_cpu_ms"] = figure(cpu_pair["fp32"])
+        results["infer_fp32_ungated_cpu_ms"] = figure(cpu_pair["ungated"], "ms",
+                                                      results["infer_fp32_gated_cpu_ms"]["median"])
         del paths["ungated"]
         session = open_session(_traced(state))
         name = session.get_inputs()[0].name

@@ -26,6 +26,9 @@ Figures (median and p99 over ROUNDS rounds, ms; issue 14's goals: <= 2.5 ms at o
                                onboard_step_ms (Look.timings_ms: gray = frame check + the
                                window's conversion, unwarp = the remap)
   onboard_step_decide_ms       telemetry_refusal + step_origin + decide_look + StepPlan
+  onboard_step_cpu_ms, onboard_step_whole_gray_cpu_ms: the first two in thread CPU time
+                               (time.thread_time, interleaved): what a dedicated core would
+                               see when the benchmark machine is shared
 """
 
 from __future__ import annotations
@@ -143,6 +146,8 @@ def run() -> dict[str, dict]:
             "k9": lambda: step(many),
             "cv2_threads": with_cv2_threads,
         }, ROUNDS, WARMUP)
+        cpu = interleaved_ms({"step": step, "whole_gray": lambda: step(image=to_gray(frame))},
+                             ROUNDS, WARMUP, clock=time.thread_time)
     finally:
         cv2.setNumThreads(cv2_default)
     stage_fig = {k: figure(v[-ROUNDS:]) for k, v in stages.items()}
@@ -152,5 +157,7 @@ def run() -> dict[str, dict]:
         "onboard_step_whole_gray_ms": figure(times["whole_gray"]),
         f"onboard_step_k{GAZES}_ms": figure(times["k9"]),
         "onboard_step_cv2_threads_ms": figure(times["cv2_threads"]),
+        "onboard_step_cpu_ms": figure(cpu["step"]),
+        "onboard_step_whole_gray_cpu_ms": figure(cpu["whole_gray"]),
         **{f"onboard_step_{k}_ms": f for k, f in stage_fig.items()},
     }
