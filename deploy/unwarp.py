@@ -2,8 +2,13 @@
 
 cv2.remap with fixed-point maps (CV_16SC2 + interpolation table, 1/32 px, far below what the
 0.2-degree columns resolve). On this machine's OpenCV 5.1 build, float32 maps measured slightly
-faster (0.79 against 0.88-1.0 ms for 1080 px, one thread) but round differently (mean 0.55 grey
-levels); we keep the fixed-point maps so that recorded replays stay bit-exact across versions.
+faster (0.79 against 0.88-1.0 ms for 1080 px, one thread; 0.95 against 1.07 ms in issue 14's
+second look) but round differently: up to 5 grey levels on a noise frame (mean 0.55) and up to
+3 on rendered SITL frames (mean 0.05, 0.06-0.09% of pixels off by more than 1), beyond a 1-level
+tolerance; we keep the fixed-point maps so that recorded replays stay bit-exact across
+versions. The remap is the floor of this stage on one thread (about 1.0-1.1 ms of the
+1.4 ms from BGR on a quiet moment); OpenCV's own threads (its default, which homing-onboard
+keeps) take it to about 0.9 ms on 2 free cores (bench: unwarp_1080_cv2_threads_ms).
 
 Only the window of the frame that the maps' bilinear taps reach is read: a BGR frame is
 converted to gray there alone (the annulus's bounding box, 847 x 847 of 1080 x 1080, about 0.6
@@ -12,6 +17,9 @@ converting the whole frame: every tap lies inside the window, and where a tap le
 the window reaches the frame's edge, so BORDER_REPLICATE sees the same edge pixels. Remapping
 the colour frame first and converting the small panorama after measured slower here (the
 3-channel remap costs about twice the gray one) and would round differently from to_gray.
+Converting only the annulus (row runs of the taps, in bands) measured slower than the whole
+window: cvtColor's cost on x86 is per row as much as per pixel. `window_gray` and `remap` are
+the two stages (the pipeline times them apart); `__call__` is both.
 """
 
 from __future__ import annotations
