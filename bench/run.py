@@ -131,9 +131,11 @@ def main(argv: list[str]) -> int:
                 figures = _load(path).run()
                 error = None
             except Exception:  # one broken benchmark must not hide the others' figures
-                error = traceback.format_exc(limit=-3)
+                sys.stdout.flush()
+                sys.stderr.flush()
+                error = f"{_tail(log, SHOWN_LINES)}\n{traceback.format_exc(limit=-3).rstrip()}"
         if error is not None:
-            print(f"FAILED\n{_tail(log, SHOWN_LINES)}\n{error.rstrip()}", flush=True)
+            print(f"FAILED\n{error}", flush=True)
             failed.append(path.stem)
             continue
         for f in figures.values():
