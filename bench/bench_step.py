@@ -10,7 +10,8 @@ ships); InferenceEngine(threads=1); OpenCV on one thread (cv2.setNumThreads(1)) 
 A step is telemetry_refusal -> Pipeline.look -> step_origin -> decide_look (arrival test over
 a full window of earlier looks, which says "not home") -> StepPlan, as the controller does it.
 Calls of the figures compared with each other are interleaved, one of each per round, so that
-the shared machine's load falls on all of them alike.
+the shared machine's load falls on all of them alike (the OpenCV-threads figure is timed apart,
+see run()).
 
 Figures (median and p99 over ROUNDS rounds, ms; issue 14's goals: <= 2.5 ms at one gaze,
 <= 4 ms at K gazes):
@@ -144,8 +145,10 @@ def run() -> dict[str, dict]:
             "step": lambda: step(record=True),
             "whole_gray": lambda: step(image=to_gray(frame)),
             "k9": lambda: step(many),
-            "cv2_threads": with_cv2_threads,
         }, ROUNDS, WARMUP)
+        # on its own: a call that waits for OpenCV's workers sleeps, and on a loaded machine
+        # the scheduler then favours whichever call comes next (measured: 2.8 against 6.4 ms)
+        times.update(interleaved_ms({"cv2_threads": with_cv2_threads}, ROUNDS, WARMUP))
         cpu = interleaved_ms({"step": step, "whole_gray": lambda: step(image=to_gray(frame))},
                              ROUNDS, WARMUP, clock=time.thread_time)
     finally:
