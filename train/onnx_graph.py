@@ -158,8 +158,12 @@ def _gaze_path() -> tuple[dict[str, NDArray], list[onnx.NodeProto]]:
         n("Unsqueeze", [GAZE_INPUT_NAME, "axis_1"], ["g_shifts_col"], name="g_shifts_col"),
         n("Add", ["g_shifts_col", "g_feature_cols"], ["g_cols_unwrapped"], name="g_cols"),
         n("Mod", ["g_cols_unwrapped", "g_conv1_cols"], ["g_cols_idx"], name="g_cols_mod"),
-        n("Gather", ["g_act2", "g_cols_idx"], ["g_act2_k"], axis=3, name="g_gather_gazes"),
-        n("Transpose", ["g_act2_k"], ["g_act2_kn"], perm=[3, 0, 1, 2, 4], name="g_gazes_first"),
+        # columns first, so that each gathered index copies a run of 4 x 12 floats: a Gather
+        # along the last axis copies single floats (0.38 ms of a 9-gaze look's 0.98 ms; the
+        # look takes 0.60 ms this way, same outputs bit for bit; thread time, issue 14)
+        n("Transpose", ["g_act2"], ["g_act2_cols"], perm=[3, 0, 1, 2], name="g_cols_first"),
+        n("Gather", ["g_act2_cols", "g_cols_idx"], ["g_act2_k"], axis=0, name="g_gather_gazes"),
+        n("Transpose", ["g_act2_k"], ["g_act2_kn"], perm=[0, 2, 3, 4, 1], name="g_gazes_first"),
         n("Reshape", ["g_act2_kn", "flat_shape"], ["g_features"], name="g_flatten"),
         n("Gemm", ["g_features", "fc1_w", "fc1_b"], ["g_fc1_out"], transB=1,
           name=FC1_GAZES_NODE),
@@ -244,3 +248,49 @@ def bearing_graph(state: Mapping[str, NDArray], name: str = "BearingNet") -> onn
     model.ir_version = IR_VERSION
     onnx.checker.check_model(model, full_check=True)
     return model
+
+
+GATE_NODE: Final = "g_gate"  # names start with g_: the gaze path's (as tests strip it)
+
+
+def gate_gaze_path(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of a `bearing_graph` model (fp32 or quantized) in which the nodes that only
+    GAZE_OUTPUT_NAME needs run inside an If on `gaze_panorama` holding a view (G > 0); else
+    the output is an empty (0, 2), as the flat graph gives for G = 0. Checked with
+    onnx.checker."""
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    graph = out.graph
+    if any(n.op_type == "If" for n in graph.node):
+        raise GraphError("the gaze path is gated already")
+    producer = {o: n for n in graph.node for o in n.output}
+    needed, stack = set(), [OUTPUT_NAME]
+    while stack:  # every node the single path's output depends on
+        node = producer.get(stack.pop())
+        if node is not None and id(node) not in needed:
+            needed.add(id(node))
+            stack.extend(node.input)
+    main = [n for n in graph.node if id(n) in needed]
+    gaze = [n for n in graph.node if id(n) not in needed]
+    inner = "g_gaze_vectors_then"
+    last = next(n for n in gaze if GAZE_OUTPUT_NAME in n.output)
+    last.output[list(last.output).index(GAZE_OUTPUT_NAME)] = inner
+    vector = helper.make_tensor_value_info
+    then_branch = helper.make_graph(gaze, "gaze_path", [],
+                                    [vector(inner, TensorProto.FLOAT, ["K", 2])])
+    empty = numpy_helper.from_array(np.zeros((0, 2), np.float32), "g_no_gazes")
+    else_branch = helper.make_graph(
+        [helper.make_node("Constant", [], ["g_no_gazes"], value=empty, name="g_no_gazes")],
+        "no_gazes", [], [vector("g_no_gazes", TensorProto.FLOAT, [0, 2])])
+    graph.initializer.append(numpy_helper.from_array(_i64(0), "g_gate_zero"))
+    n = helper.make_node
+    gate = [
+        n("Shape", [GAZE_PANORAMA_NAME], ["g_gate_views"], start=0, end=1, name="g_gate_views"),
+        n("Greater", ["g_gate_views", "g_gate_zero"], ["g_gate_any"], name="g_gate_any"),
+        n("If", ["g_gate_any"], [GAZE_OUTPUT_NAME], then_branch=then_branch,
+          else_branch=else_branch, name=GATE_NODE),
+    ]
+    del graph.node[:]
+    graph.node.extend(main + gate)
+    onnx.checker.check_model(out, full_check=True)
+    return out
