@@ -27,7 +27,13 @@ Figures (median and p99 over ROUNDS rounds, ms; issue 14's goals: <= 2.5 ms at o
                                onboard_step_ms (Look.timings_ms: gray = frame check + the
                                window's conversion, unwarp = the remap)
   onboard_step_decide_ms       telemetry_refusal + step_origin + decide_look + StepPlan
-  onboard_step_cpu_ms, onboard_step_whole_gray_cpu_ms: the first two in thread CPU time
+  onboard_step_view_far_ms     the step homed by view (--memory, docs/homing.md) 2 m from the
+                               nest: the nest ratio and perfect memory's best match over the
+                               spiral's 100 views (the adaptive step)
+  onboard_step_view_near_ms    the same 0.3 m from the nest: the look is localised against the
+                               views within 1.5 m of the nest
+  onboard_step_cpu_ms, onboard_step_whole_gray_cpu_ms, onboard_step_view_far_cpu_ms,
+  onboard_step_view_near_cpu_ms: those in thread CPU time
                                (time.thread_time, interleaved): what a dedicated core would
                                see when the benchmark machine is shared
 """
@@ -45,6 +51,7 @@ import numpy as np
 import torch
 from _timing import figure, interleaved_ms
 
+from homing.deploy import conventions as cv
 from homing.deploy.controller import ControllerConfig
 from homing.deploy.decisions import (
     LookHistory,
@@ -54,8 +61,12 @@ from homing.deploy.decisions import (
     telemetry_refusal,
 )
 from homing.deploy.engine import InferenceEngine
+from homing.deploy.formats.view_memory import ViewMemory
 from homing.deploy.pipeline import Look, Pipeline
+from homing.deploy.refine import ViewHoming
+from homing.deploy.ridf import view_code
 from homing.deploy.unwarp import to_gray
+from homing.sitl.patterns import spiral_offsets
 from homing.sitl.render import CameraPose, Renderer, default_lens
 from homing.sitl.world import build_world
 from homing.train.export import export_onnx
@@ -109,6 +120,22 @@ def _model(lens, folder: Path) -> Path:
     return path
 
 
+def _view(world, lens) -> ViewHoming:
+    """The spiral's 100 views as a view memory (rendered panoramas at northward yaw)."""
+    renderer = Renderer(world, lens)
+    nest = np.asarray(world.nest_enu_m, dtype=np.float64)
+    offsets = spiral_offsets()
+    codes = np.stack([view_code(renderer.panorama(CameraPose(
+        *(nest + cv.enu_from_ned(o)), 0.0))) for o in offsets])
+    return ViewHoming.from_memory(ViewMemory(codes, offsets.astype(np.float64),
+                                             np.zeros(len(offsets)), "bench"))
+
+
+def _frame_at(world, lens, offset_ne: tuple[float, float]) -> np.ndarray:
+    nest = np.asarray(world.nest_enu_m, dtype=np.float64)
+    return Renderer(world, lens).raw(CameraPose(*(nest + cv.enu_from_ned(offset_ne)), 0.3))
+
+
 def run() -> dict[str, dict]:
     torch.set_num_threads(1)
     cv2_default = cv2.getNumThreads()
@@ -121,6 +148,15 @@ def run() -> dict[str, dict]:
         engine = InferenceEngine(_model(lens, Path(tmp)), lens, threads=1)
     one, many = Pipeline(lens, engine), Pipeline(lens, engine, gazes=GAZES)
     history = _history()
+    view = _view(world, lens)
+    far, near = _frame_at(world, lens, (2.0, 0.0)), _frame_at(world, lens, (0.2, -0.2))
+
+    def view_step(image: np.ndarray, mode: str) -> None:
+        look = one.look(image, tel.yaw_rad)
+        origin, _ = step_origin((tel.north_m, tel.east_m), None, CFG.step_origin_tol_m)
+        decided = decide_look(look, tel.north_m, tel.east_m, LookHistory(), CFG, origin, view)
+        if decided.plan is None or (decided.view or {}).get("mode") != mode:
+            raise RuntimeError(f"the look by view was not a {mode} step: {decided}")
     stages: dict[str, list[float]] = {"gray": [], "unwarp": [], "infer": [], "decide": []}
 
     def step(pipeline: Pipeline = one, image: np.ndarray = frame, record: bool = False) -> None:
@@ -145,11 +181,15 @@ def run() -> dict[str, dict]:
             "step": lambda: step(record=True),
             "whole_gray": lambda: step(image=to_gray(frame)),
             "k9": lambda: step(many),
+            "view_far": lambda: view_step(far, "network"),
+            "view_near": lambda: view_step(near, "localised"),
         }, ROUNDS, WARMUP)
         # on its own: a call that waits for OpenCV's workers sleeps, and on a loaded machine
         # the scheduler then favours whichever call comes next (measured: 2.8 against 6.4 ms)
         times.update(interleaved_ms({"cv2_threads": with_cv2_threads}, ROUNDS, WARMUP))
-        cpu = interleaved_ms({"step": step, "whole_gray": lambda: step(image=to_gray(frame))},
+        cpu = interleaved_ms({"step": step, "whole_gray": lambda: step(image=to_gray(frame)),
+                              "view_far": lambda: view_step(far, "network"),
+                              "view_near": lambda: view_step(near, "localised")},
                              ROUNDS, WARMUP, clock=time.thread_time)
     finally:
         cv2.setNumThreads(cv2_default)
@@ -160,7 +200,11 @@ def run() -> dict[str, dict]:
         "onboard_step_whole_gray_ms": figure(times["whole_gray"]),
         f"onboard_step_k{GAZES}_ms": figure(times["k9"]),
         "onboard_step_cv2_threads_ms": figure(times["cv2_threads"]),
+        "onboard_step_view_far_ms": figure(times["view_far"]),
+        "onboard_step_view_near_ms": figure(times["view_near"]),
         "onboard_step_cpu_ms": figure(cpu["step"]),
         "onboard_step_whole_gray_cpu_ms": figure(cpu["whole_gray"]),
+        "onboard_step_view_far_cpu_ms": figure(cpu["view_far"]),
+        "onboard_step_view_near_cpu_ms": figure(cpu["view_near"]),
         **{f"onboard_step_{k}_ms": f for k, f in stage_fig.items()},
     }
