@@ -16,6 +16,8 @@ EVAL = CommandTable(
         "table": Command("homing.train.eval_table", "the paper's table, averaged over seeds"),
         "flight": Command("homing.train.flight_report",
                           "the field kit's report of a flight log (homing.jsonl)"),
+        "baselines": Command("homing.train.baselines_cli",
+                             "perfect memory and RIDF descent beside the CNN, same views"),
         "reproduce": Command("homing.train.reproduce",
                              "the paper's experiments in one command"),
     },

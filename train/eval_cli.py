@@ -46,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exclude-radius", type=float, default=None, metavar="M",
                    help="views closer than this to the nest are not scored (default: the "
                         "run's, else the dataset's 0.05 m)")
+    p.add_argument("--on-flight", type=Path, default=None, metavar="OTHER",
+                   help="score on every location of this other recorded or imported flight "
+                        "(unwarped with its own calibration, which must be the model's) "
+                        "instead of a rendered grid; needs no simulated world")
     p.add_argument("--no-gradcam", action="store_true", help="skip the Grad-CAM figure")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -56,19 +60,27 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch < 1:
         raise UsageError(f"--batch must be >= 1, got {args.batch}")
+    if args.on_flight is not None and (args.world or args.world_file or args.view_cache
+                                       or args.views != "panorama"):
+        raise UsageError("--on-flight scores the flight's own frames: --world, --world-file, "
+                         "--views and --view-cache do not apply")
     cfg = EvalConfig(run_dir=args.run, out_dir=args.out, flight_dir=args.flight,
                      grid_size_m=args.eval_size, grid_spacing_m=args.eval_grid,
                      world_kind=args.world, world_file=args.world_file,
                      compare_world=args.compare_world, views=args.views, batch_size=args.batch,
                      exclude_radius_m=args.exclude_radius, gradcam=not args.no_gradcam,
-                     progress=not args.quiet, view_cache=args.view_cache, gazes=args.gazes)
+                     progress=not args.quiet, view_cache=args.view_cache, gazes=args.gazes,
+                     on_flight=args.on_flight)
     try:
         summary = evaluate_run(cfg)
     except (EvaluationError, OSError) as e:
         print(f"homing-eval: {e}", file=sys.stderr)
         return ExitCode.USAGE
-    keys = ("train_error_deg_mean", "train_error_deg_std", "eval_error_deg_mean",
-            "eval_error_deg_std", "confidence_mean", "convergence_offset_m",
-            "catchment_fraction")
+    keys: tuple[str, ...] = ("train_error_deg_mean", "train_error_deg_std",
+                             "eval_error_deg_mean", "eval_error_deg_std", "confidence_mean",
+                             "convergence_offset_m", "catchment_fraction")
+    if args.on_flight is not None:
+        keys = ("locations", "eval_error_deg_mean", "eval_error_deg_std",
+                "eval_error_deg_mean_all_gazes", "confidence_mean", "convergence_offset_m")
     print(json.dumps({"out": str(args.out), **{k: summary[k] for k in keys}}))
     return ExitCode.OK

@@ -157,6 +157,27 @@ def map_data(result: GridResult, obstacles_: tuple[figures.Obstacle, ...], title
 
 
 
+def grid_figures(out: Path, md: figures.MapData, result: GridResult,
+                 train_points_ne: np.ndarray | None = None,
+                 train_vectors_ne: np.ndarray | None = None) -> list[Path]:
+    """The bearing, error and confidence maps and the stream plot of a scored grid."""
+    preds = result.preds
+    return [
+        figures.bearing_map(out / "bearing_map.png", md, preds.positions_ned_m,
+                            preds.home_vectors_ne(), train_points_ne, train_vectors_ne),
+        figures.scalar_map(out / "error_map.png", md,
+                           result.grid.as_image(preds.errors_deg, result.mask),
+                           "angular error (northward gaze)", "error [deg]", 0, 180, "magma_r",
+                           train_points_ne),
+        figures.scalar_map(out / "confidence_map.png", md,
+                           result.grid.as_image(preds.confidence, result.mask),
+                           "confidence |output|", "confidence", 0, 1, "viridis",
+                           train_points_ne),
+        figures.stream_plot(out / "stream_plot.png", md, result.field_ne(), result.conv),
+    ]
+
+
+
 def gradcam_plot(path: Path, model: BearingNet, result: GridResult) -> Path:
     from homing.train.evaluate import panorama_input
 

@@ -36,6 +36,7 @@ from homing.train.eval_report import (
     conv_summary,
     finite_or_none,
     gradcam_plot,
+    grid_figures,
     map_data,
     obstacles,
     report_markdown,
@@ -89,6 +90,7 @@ class EvalConfig:
     progress: bool = True
     view_cache: Path | None = None  # keep rendered evaluation views here (uint8 .npy)
     gazes: int = 1  # K-gaze looks on the grid (deploy.engine's), beside the single gaze
+    on_flight: Path | None = None  # score on this flight's locations instead (eval_flight)
 
 
 
@@ -172,18 +174,26 @@ def world_from_meta(doc: dict[str, Any], flight_dir: Path) -> Any:
 
 
 def resolve_world(cfg: EvalConfig, flight: Flight) -> Any:
+    return world_for(flight, cfg.world_file, cfg.world_kind)
+
+
+
+def world_for(flight: Flight, world_file: Path | None = None, world_kind: str | None = None
+              ) -> Any:
+    """The world to render the unseen grid in: a world file, else the flight's own world
+    (in another kind of the same seed with `world_kind`)."""
     from homing.sitl.world import World, WorldError, build_world
 
     try:
-        if cfg.world_file is not None:
-            return World.from_json(cfg.world_file)
+        if world_file is not None:
+            return World.from_json(world_file)
         if flight.meta.world is None:
             raise EvaluationError(
                 f"{flight.folder}: a flight without a simulated world (a real flight): pass "
                 f"--world-file to render the unseen grid in")
         world = world_from_meta(flight.meta.world, flight.folder)
-        if cfg.world_kind is not None:
-            world = build_world(cfg.world_kind, world.seed, nest_enu_m=world.nest_enu_m)
+        if world_kind is not None:
+            world = build_world(world_kind, world.seed, nest_enu_m=world.nest_enu_m)
         return world
     except WorldError as e:
         raise EvaluationError(str(e)) from None
@@ -208,6 +218,10 @@ def evaluate_run(cfg: EvalConfig) -> dict[str, Any]:
         gaze_offsets_deg(cfg.gazes)
     except ValueError as e:
         raise EvaluationError(f"--gazes: {e}") from None
+    if cfg.on_flight is not None:
+        from homing.train.eval_flight import evaluate_on_flight
+
+        return evaluate_on_flight(cfg)
     timings = Timings()
     model, run_summary = load_run(cfg.run_dir)
     flight_dir = resolve_flight_dir(cfg, run_summary)
@@ -278,20 +292,7 @@ def evaluate_run(cfg: EvalConfig) -> dict[str, Any]:
     md = map_data(main, shade, f"{world.kind} seed {world.seed}, "
                                 f"{pattern or 'flight'} training")
     out = cfg.out_dir
-    written = [
-        figures.bearing_map(out / "bearing_map.png", md, main.preds.positions_ned_m,
-                            main.preds.home_vectors_ne(), train.positions_ned_m,
-                            train.home_vectors_ne()),
-        figures.scalar_map(out / "error_map.png", md, main.grid.as_image(main.preds.errors_deg,
-                                                                          main.mask),
-                           "angular error (northward gaze)", "error [deg]", 0, 180, "magma_r",
-                           train.positions_ned_m),
-        figures.scalar_map(out / "confidence_map.png", md,
-                           main.grid.as_image(main.preds.confidence, main.mask),
-                           "confidence |output|", "confidence", 0, 1, "viridis",
-                           train.positions_ned_m),
-        figures.stream_plot(out / "stream_plot.png", md, main.field_ne(), main.conv),
-    ]
+    written = grid_figures(out, md, main, train.positions_ned_m, train.home_vectors_ne())
     if cfg.gradcam and main.kept_views:
         written.append(gradcam_plot(out / "gradcam.png", model, main))
     timings.add("figures_s", t0)

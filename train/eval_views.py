@@ -37,23 +37,39 @@ def northward_vehicle_yaw_rad(lens: LensModel) -> float:
 
 
 
-def training_predictions(model: BearingNet, flight: Flight, batch_size: int,
-                         exclude_radius_m: float) -> Predictions:
-    """The flight's own frames, unwarped as for training and rolled to northward gaze."""
-    from homing.deploy.conventions import gaze_yaw_rad
+def flight_dataset(flight: Flight, exclude_radius_m: float):
+    """The flight's frames unwarped with its own calibration, as `homing-train` does
+    (PanoramaDataset.from_flight); the locations within the radius of the nest left out."""
     from homing.train.dataset import DatasetError, PanoramaDataset
 
     try:
-        data = PanoramaDataset.from_flight(flight, exclude_radius_m=exclude_radius_m)
+        return PanoramaDataset.from_flight(flight, exclude_radius_m=exclude_radius_m)
     except (DatasetError, FrameError, FlightError) as e:
         raise EvaluationError(str(e)) from None
+
+
+
+def north_views(data) -> tuple[NDArray[np.uint8], FloatArray]:
+    """A dataset's panoramas each rolled by whole degrees to the gaze nearest north
+    (evaluate.roll_to_north), and the exact gaze yaw after the roll."""
+    from homing.deploy.conventions import gaze_yaw_rad
+
     panos, gazes = [], []
     for pano, yaw in zip(data.panoramas, data.yaws_rad, strict=True):
         rolled, gaze = roll_to_north(pano, float(gaze_yaw_rad(yaw, data.mount_offset_rad)))
         panos.append(rolled)
         gazes.append(gaze)
-    out = predict(model, np.stack(panos), batch_size)
-    return Predictions(data.positions_ned_m, np.array(gazes), out, flight.meta.nest_ned_m)
+    return np.stack(panos), np.array(gazes)
+
+
+
+def training_predictions(model: BearingNet, flight: Flight, batch_size: int,
+                         exclude_radius_m: float) -> Predictions:
+    """The flight's own frames, unwarped as for training and rolled to northward gaze."""
+    data = flight_dataset(flight, exclude_radius_m)
+    panos, gazes = north_views(data)
+    out = predict(model, panos, batch_size)
+    return Predictions(data.positions_ned_m, gazes, out, flight.meta.nest_ned_m)
 
 
 

@@ -145,6 +145,19 @@ def scalar_map(path: Path, m: MapData, image: FloatArray, title: str, label: str
     return _save(fig, path)
 
 
+def point_map(path: Path, m: MapData, points_ne: FloatArray, values: FloatArray, title: str,
+              label: str, vmin: float, vmax: float, cmap: str) -> Path:
+    """A value per scattered location (e.g. a spiral flight's), as coloured dots."""
+    fig = Figure(figsize=(7, 6))
+    ax = fig.add_subplot()
+    x, y = m.rel(points_ne)
+    sc = ax.scatter(x, y, c=np.asarray(values), vmin=vmin, vmax=vmax, cmap=cmap, s=36,
+                    edgecolors="k", linewidths=0.3, zorder=5)
+    fig.colorbar(sc, ax=ax, label=label, shrink=0.85)
+    _frame(ax, m, title, filled=False)
+    return _save(fig, path)
+
+
 def _streams(ax: Axes, m: MapData, field_ne: FloatArray, conv: Convergence,
              expected_ne: tuple[float, float] | None = None) -> None:
     v = np.nan_to_num(field_ne)
