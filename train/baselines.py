@@ -54,15 +54,20 @@ def neighbourhood(positions_ne: FloatArray, i: int, min_neighbours: int = MIN_NE
                   min_spread: float = MIN_SPREAD) -> NDArray[np.int64]:
     """Location i and its nearest others, the fewest (at least `min_neighbours`) whose offsets
     span both directions (singular-value ratio >= min_spread): along a spiral the nearest
-    locations lie on one line, and a plane through a line has no gradient across it."""
+    locations lie on one line, and a plane through a line has no gradient across it. All
+    locations when no smaller set spans them that well; an error if even they lie on a line."""
     d = np.hypot(*(positions_ne - positions_ne[i]).T)
     order = np.argsort(d, kind="stable")
+
+    def spread(sel: NDArray[np.int64]) -> float:
+        s = np.linalg.svd(positions_ne[sel] - positions_ne[sel].mean(axis=0), compute_uv=False)
+        return float(s[1] / s[0]) if len(s) == 2 and s[0] > 0 else 0.0
+
     for k in range(min_neighbours + 1, len(order) + 1):
-        sel = order[:k]
-        off = positions_ne[sel] - positions_ne[sel].mean(axis=0)
-        s = np.linalg.svd(off, compute_uv=False)
-        if len(s) == 2 and s[0] > 0 and s[1] / s[0] >= min_spread:
-            return sel
+        if spread(order[:k]) >= min_spread:
+            return order[:k]
+    if spread(order) > 1e-6:
+        return order
     raise EvaluationError(f"RIDF descent: the {len(positions_ne)} locations do not span two "
                           f"directions around {positions_ne[i].tolist()}")
 
@@ -172,12 +177,15 @@ def median_time_ms(look: Callable[[NDArray[np.uint8]], Any], views: list[NDArray
 def table_markdown(rows: list[dict[str, Any]], where: str) -> str:
     lines = [f"Home-direction error at northward gaze on {where}.", "",
              "| method | error [deg] mean +- std | median | views | memory onboard | "
-             "time per look (1 core) |",
-             "|---|---|---|---|---|---|"]
+             "time per look (1 core) | convergence point from nest | catchment |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        off, catch = r.get("convergence_offset_m"), r.get("catchment_fraction")
         lines.append(f"| {r['method']} | {r['error_deg_mean']:.2f} +- {r['error_deg_std']:.2f} "
                      f"| {r['error_deg_median']:.2f} | {r['count']} | "
-                     f"{human_bytes(r['memory_bytes'])} | {r['time_per_look_ms']:.2f} ms |")
+                     f"{human_bytes(r['memory_bytes'])} | {r['time_per_look_ms']:.2f} ms | "
+                     f"{'-' if off is None else f'{off:.2f} m'} | "
+                     f"{'-' if catch is None else f'{100 * catch:.0f}%'} |")
     return "\n".join(lines) + "\n"
 
 

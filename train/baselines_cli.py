@@ -295,6 +295,8 @@ def method_rows(cfg: BaselineConfig, views: Views, nest: tuple[float, float],
         neighbourhood,
         plane_gradients,
     )
+    from homing.train.eval_flight import no_flow
+    from homing.train.eval_report import conv_summary
     from homing.train.evaluate import Predictions, error_by_distance
 
     s = views.scores
@@ -328,9 +330,10 @@ def method_rows(cfg: BaselineConfig, views: Views, nest: tuple[float, float],
         preds = Predictions(pos, views.gaze_yaw_rad, xy, nest)
         ms = median_time_ms(look, samples)
         row = BaselineRow(name, preds.errors_deg, int(nbytes), ms, len(samples), note)
-        rows.append(row.as_dict(error_by_distance(preds)))
-        written += [f"{name}/{p.name}" for p in method_figures(cfg.out_dir / name, views, preds,
-                                                               nest, name)]
+        paths, grid = method_figures(cfg.out_dir / name, views, preds, nest, name)
+        rows.append({**row.as_dict(error_by_distance(preds)),
+                     **(conv_summary(grid.conv) if grid is not None else no_flow(nest))})
+        written += [f"{name}/{p.name}" for p in paths]
     return rows, written
 
 
@@ -358,7 +361,9 @@ def cnn_look(run_dir: Path | None, model: Any) -> tuple[Any, int, str]:
 
 
 def method_figures(out: Path, views: Views, preds: Any, nest: tuple[float, float],
-                   name: str) -> list[Path]:
+                   name: str) -> tuple[list[Path], Any]:
+    """A method's maps, and its GridResult (flow and catchment) when the locations are a
+    grid (else None)."""
     from homing.train.eval_flight import as_grid_result, location_figures
     from homing.train.eval_scoring import GridResult
     from homing.train.evaluate import grid_convergence
@@ -372,4 +377,4 @@ def method_figures(out: Path, views: Views, preds: Any, nest: tuple[float, float
                           grid_convergence(views.grid, preds, mask), {})
     else:
         grid = as_grid_result(views.positions_ne, preds, preds)
-    return location_figures(out, grid, preds, nest, views.shade, title)
+    return location_figures(out, grid, preds, nest, views.shade, title), grid
