@@ -39,9 +39,11 @@ from homing.train.evaluate import (
     EvaluationError,
     Grid,
     Predictions,
+    batched,
     error_by_distance,
     grid_convergence,
     predict,
+    predict_batches,
     predict_gaze_batches,
 )
 from homing.train.flowfield import Convergence
@@ -176,7 +178,7 @@ class FlightScores:
 
 def score_flight(model: Any, flight: Flight, exclude_radius_m: float, batch_size: int,
                  gazes: int, timings: Timings) -> FlightScores:
-    from homing.train.training import angular_errors_deg, predict_samples
+    from homing.train.training import angular_errors_deg
 
     t0 = time.perf_counter()
     data = flight_dataset(flight, exclude_radius_m)
@@ -190,7 +192,11 @@ def score_flight(model: Any, flight: Flight, exclude_radius_m: float, batch_size
         out_k1, out = predict_gaze_batches(model, batches, gazes)
     timings.add("north_infer_s", t0)
     t0 = time.perf_counter()
-    errors_all = angular_errors_deg(predict_samples(model, data), data)
+    # the dataset's 360 rolls per location, in its sample order; a plain forward pass (the
+    # training's patch engine is for gradients and is slower here)
+    rolled = (np.stack([data.view(i) for i in chunk])
+              for chunk in batched(range(len(data)), batch_size))
+    errors_all = angular_errors_deg(predict_batches(model, rolled), data)
     timings.add("all_gazes_infer_s", t0)
     nest = flight.meta.nest_ned_m
     return FlightScores(Predictions(data.positions_ned_m, gaze, out, nest),

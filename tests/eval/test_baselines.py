@@ -95,6 +95,7 @@ def flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "run": stub_run(root / "run")}
 
 
+@pytest.mark.slow
 def test_baselines_on_their_own_flight_and_with_the_cnn(flights: dict[str, Path],
                                                         tmp_path: Path, capsys) -> None:
     """Scored on the learning flight itself, perfect memory finds each view in memory: the

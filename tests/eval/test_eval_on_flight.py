@@ -54,6 +54,7 @@ def flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "run": stub_run(root / "run")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["grid", "scatter"])
 def test_on_flight_errors_are_the_hand_computed_ones(flights: dict[str, Path], kind: str,
                                                      tmp_path: Path, capsys) -> None:
@@ -88,6 +89,7 @@ def test_on_flight_errors_are_the_hand_computed_ones(flights: dict[str, Path], k
                                    atol=1e-6)
 
 
+@pytest.mark.slow
 def test_on_flight_k_gazes_keep_the_single_gaze(flights: dict[str, Path], tmp_path: Path
                                                 ) -> None:
     out = tmp_path / "k3"
