@@ -248,7 +248,8 @@ def evaluate_on_flight(cfg: Any) -> dict[str, Any]:
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    title = f"{pattern or 'run'} training, scored on flight {other.folder.name}"
+    title = (f"{pattern or 'run'} training, scored on flight "
+             f"{'/'.join(other.folder.resolve().parts[-2:])}")
     written = location_figures(out, grid, preds, nest, flight_shading(other), title)
     timings.add("figures_s", t0)
     summary["figures"] = [p.name for p in written]
