@@ -111,6 +111,8 @@ class ViewScores:
     pm_rel_rad: list[float] = field(default_factory=list)
     nest_diff: list[float] = field(default_factory=list)
     cnn_xy: list[FloatArray] = field(default_factory=list)
+    gazes: int = 1                # also the CNN's K-gaze look when K > 1
+    cnn_k_xy: list[FloatArray] = field(default_factory=list)
     samples: list[NDArray[np.uint8]] = field(default_factory=list)  # views kept for timing
     keep_samples: int = 0
 
@@ -124,10 +126,18 @@ class ViewScores:
         if self.model is not None and len(batch):
             from homing.train.evaluate import predict_batches
 
-            self.cnn_xy.append(predict_batches(self.model, [batch]))
+            if self.gazes == 1:
+                self.cnn_xy.append(predict_batches(self.model, [batch]))
+            else:
+                from homing.train.evaluate import predict_gaze_batches
 
-    def cnn_output(self) -> FloatArray:
-        return np.concatenate(self.cnn_xy) if self.cnn_xy else np.zeros((0, 2))
+                one, k = predict_gaze_batches(self.model, [batch], self.gazes)
+                self.cnn_xy.append(one)
+                self.cnn_k_xy.append(k)
+
+    def cnn_output(self, k_gazes: bool = False) -> FloatArray:
+        parts = self.cnn_k_xy if k_gazes else self.cnn_xy
+        return np.concatenate(parts) if parts else np.zeros((0, 2))
 
 
 # --- the table -----------------------------------------------------------------------------

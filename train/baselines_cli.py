@@ -52,6 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the CNN was scored on")
     p.add_argument("--run", type=Path, default=None,
                    help="also score this homing-train run's CNN on the same views")
+    p.add_argument("--gazes", type=int, default=1, metavar="K",
+                   help="with --run, also score the CNN's K-gaze look (K divides 90) as "
+                        "homing-eval --gazes K does")
     p.add_argument("--exclude-radius", type=float, default=None, metavar="M",
                    help="views closer than this to the nest are not scored (default: the "
                         "run's, else the dataset's 0.05 m)")
@@ -76,6 +79,7 @@ class BaselineConfig:
     batch_size: int = 64
     timing_looks: int = 30
     progress: bool = True
+    gazes: int = 1
 
 
 def config_from_args(args: argparse.Namespace) -> BaselineConfig:
@@ -85,6 +89,14 @@ def config_from_args(args: argparse.Namespace) -> BaselineConfig:
         raise UsageError(f"--timing-looks must be >= 1, got {args.timing_looks}")
     if args.exclude_radius is not None and not args.exclude_radius >= 0:
         raise UsageError(f"--exclude-radius must be >= 0, got {args.exclude_radius}")
+    from homing.deploy.engine import gaze_offsets_deg
+
+    try:
+        gaze_offsets_deg(args.gazes)
+    except ValueError as e:
+        raise UsageError(f"--gazes: {e}") from None
+    if args.gazes > 1 and args.run is None:
+        raise UsageError("--gazes scores the CNN's K-gaze look: give the CNN with --run")
     if args.eval_grid is not None and not args.eval_grid > 0:
         raise UsageError(f"--eval-grid must be > 0, got {args.eval_grid}")
     if args.on_flight is not None and (args.world_file or args.view_cache
@@ -94,7 +106,8 @@ def config_from_args(args: argparse.Namespace) -> BaselineConfig:
     return BaselineConfig(args.flight, args.out, args.on_flight,
                           0.25 if args.eval_grid is None else args.eval_grid, args.eval_size,
                           args.world_file, args.views, args.view_cache, args.run,
-                          args.exclude_radius, args.batch, args.timing_looks, not args.quiet)
+                          args.exclude_radius, args.batch, args.timing_looks, not args.quiet,
+                          args.gazes)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -243,7 +256,7 @@ def run_baselines(cfg: BaselineConfig) -> dict[str, Any]:
         value = run_summary.get("exclude_radius_m")
         radius = float(value) if isinstance(value, int | float) else DEFAULT_EXCLUDE_RADIUS_M
     memory = memory_from_flight(flight)
-    scores = ViewScores(memory, model, keep_samples=cfg.timing_looks)
+    scores = ViewScores(memory, model, keep_samples=cfg.timing_looks, gazes=cfg.gazes)
     t0 = time.perf_counter()
     views = (flight_views(cfg, other, scores, radius) if other is not None
              else grid_views(cfg, flight, scores, radius))
@@ -325,6 +338,10 @@ def method_rows(cfg: BaselineConfig, views: Views, nest: tuple[float, float],
     if model is not None:
         look, cnn_bytes, what = cnn_look(cfg.run_dir, model)
         methods.insert(0, ("cnn", s.cnn_output(), cnn_bytes, look, what))
+        if cfg.gazes > 1:
+            look_k, _, what_k = cnn_look(cfg.run_dir, model, cfg.gazes)
+            methods.insert(1, (f"cnn_k{cfg.gazes}", s.cnn_output(k_gazes=True), cnn_bytes,
+                               look_k, what_k))
     rows, written = [], []
     for name, xy, nbytes, look, note in methods:
         preds = Predictions(pos, views.gaze_yaw_rad, xy, nest)
@@ -337,24 +354,30 @@ def method_rows(cfg: BaselineConfig, views: Views, nest: tuple[float, float],
     return rows, written
 
 
-def cnn_look(run_dir: Path | None, model: Any) -> tuple[Any, int, str]:
-    """One CNN look as onboard: the run's model.onnx through deploy.engine on one thread;
-    without it, the BearingNet in torch (one thread) and its fp32 parameter bytes."""
+def cnn_look(run_dir: Path | None, model: Any, gazes: int = 1) -> tuple[Any, int, str]:
+    """One CNN look as onboard: the run's model.onnx through deploy.engine on one thread
+    (infer_gazes for K > 1); without it, the BearingNet in torch (one thread, the K rolls as
+    one batch) and its fp32 parameter bytes."""
     onnx = None if run_dir is None else run_dir / "model.onnx"
     if onnx is not None and onnx.exists():
         from homing.deploy.engine import InferenceEngine
 
         engine = InferenceEngine(onnx, threads=1)
-        return engine.infer, onnx.stat().st_size, f"{onnx.name} (onnxruntime, 1 thread)"
+        what = f"{onnx.name} (onnxruntime, 1 thread)"
+        if gazes == 1:
+            return engine.infer, onnx.stat().st_size, what
+        return (lambda v: engine.infer_gazes(v, gazes)), onnx.stat().st_size, \
+            f"{what}, {gazes}-gaze look"
     import torch
 
+    from homing.deploy.engine import gaze_views
     from homing.train.evaluate import panorama_input
 
     torch.set_num_threads(1)
 
     def look(v: NDArray[np.uint8]) -> Any:
         with torch.inference_mode():
-            return model(panorama_input(v[None]))
+            return model(panorama_input(gaze_views(v, gazes) if gazes > 1 else v[None]))
 
     params = sum(p.numel() for p in model.parameters())
     return look, 4 * params, "model.pt in torch (1 thread; no model.onnx in the run)"

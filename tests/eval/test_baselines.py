@@ -103,13 +103,14 @@ def test_baselines_on_their_own_flight_and_with_the_cnn(flights: dict[str, Path]
     out = tmp_path / "b"
     assert eval_main(["baselines", str(flights["grid"]), "--on-flight", str(flights["grid"]),
                       "--out", str(out), "--run", str(flights["run"]), "--timing-looks", "2",
-                      "--quiet"]) == 0
+                      "--gazes", "3", "--quiet"]) == 0
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     s = json.loads((out / "summary.json").read_text())
     rows = {r["method"]: r for r in s["baselines"]}
     assert s["source"] == "flight" and s["locations"] == 8 and s["memory_views"] == 9
-    assert list(rows) == ["cnn", "perfect_memory", "ridf_descent"]
+    assert list(rows) == ["cnn", "cnn_k3", "perfect_memory", "ridf_descent"]
     assert rows["perfect_memory"]["error_deg_mean"] < 0.6
+    assert rows["cnn_k3"]["error_deg_mean"] != pytest.approx(rows["cnn"]["error_deg_mean"])
     assert last["perfect_memory"]["error_deg_mean"] == rows["perfect_memory"]["error_deg_mean"]
     # what each method keeps onboard, by the file it would carry
     assert rows["perfect_memory"]["memory_bytes"] == (out / "memory.npz").stat().st_size
@@ -147,6 +148,8 @@ def test_baselines_on_scattered_locations(flights: dict[str, Path], tmp_path: Pa
     (["--exclude-radius", "-1"], "--exclude-radius must be >= 0"),
     (["--eval-grid", "0"], "--eval-grid must be > 0"),
     (["--on-flight", "X", "--view-cache", "c"], "--on-flight scores the flight's own frames"),
+    (["--gazes", "4"], "--gazes: gaze count k=4 is not allowed"),
+    (["--gazes", "3"], "give the CNN with --run"),
 ])
 def test_baselines_argument_errors(flights: dict[str, Path], tmp_path: Path, capsys,
                                    extra: list[str], message: str) -> None:
