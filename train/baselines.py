@@ -148,7 +148,8 @@ class BaselineRow:
     method: str
     errors_deg: FloatArray
     memory_bytes: int
-    time_per_look_ms: float
+    time_per_look_ms: float      # median wall time
+    time_per_look_cpu_ms: float  # median CPU time of the calling thread
     time_looks: int
     note: str = ""
 
@@ -158,42 +159,46 @@ class BaselineRow:
             "method": self.method, "error_deg_mean": s.mean_deg, "error_deg_std": s.std_deg,
             "error_deg_median": s.median_deg, "count": s.count,
             "memory_bytes": self.memory_bytes, "time_per_look_ms": self.time_per_look_ms,
-            "time_looks": self.time_looks, "note": self.note}
+            "time_per_look_cpu_ms": self.time_per_look_cpu_ms, "time_looks": self.time_looks,
+            "note": self.note}
         if by_distance is not None:
             doc["error_by_distance"] = by_distance
         return doc
 
 
-def median_time_ms(look: Callable[[NDArray[np.uint8]], Any], views: list[NDArray[np.uint8]],
-                   repeats: int = 1) -> float:
-    """Median wall time of one look over the views (after one warm-up), on one core."""
+def median_time_ms(look: Callable[[NDArray[np.uint8]], Any], views: list[NDArray[np.uint8]]
+                   ) -> tuple[float, float]:
+    """(median wall time, median CPU time of this thread) of one look over the views, in ms,
+    after one warm-up, with cv2 on one thread. The CPU time is immune to other processes
+    preempting this one on a shared machine; wall time is what a vehicle would wait."""
     import cv2
 
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         look(views[0])
-        times = []
+        wall, cpu = [], []
         for v in views:
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                look(v)
-                times.append(time.perf_counter() - t0)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            look(v)
+            cpu.append(time.thread_time() - c0)
+            wall.append(time.perf_counter() - t0)
     finally:
         cv2.setNumThreads(threads)
-    return float(np.median(times) * 1e3)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def table_markdown(rows: list[dict[str, Any]], where: str) -> str:
     lines = [f"Home-direction error at northward gaze on {where}.", "",
              "| method | error [deg] mean +- std | median | views | memory onboard | "
-             "time per look (1 core) | convergence point from nest | catchment |",
+             "time per look, 1 core: CPU (wall) | convergence point from nest | catchment |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         off, catch = r.get("convergence_offset_m"), r.get("catchment_fraction")
         lines.append(f"| {r['method']} | {r['error_deg_mean']:.2f} +- {r['error_deg_std']:.2f} "
                      f"| {r['error_deg_median']:.2f} | {r['count']} | "
-                     f"{human_bytes(r['memory_bytes'])} | {r['time_per_look_ms']:.2f} ms | "
+                     f"{human_bytes(r['memory_bytes'])} | {r['time_per_look_cpu_ms']:.2f} ms "
+                     f"({r['time_per_look_ms']:.2f} ms) | "
                      f"{'-' if off is None else f'{off:.2f} m'} | "
                      f"{'-' if catch is None else f'{100 * catch:.0f}%'} |")
     return "\n".join(lines) + "\n"

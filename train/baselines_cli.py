@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         return ExitCode.USAGE
     print(json.dumps({"out": str(cfg.out_dir), **{
         r["method"]: {"error_deg_mean": r["error_deg_mean"], "memory_bytes": r["memory_bytes"],
-                      "time_per_look_ms": r["time_per_look_ms"]}
+                      "time_per_look_cpu_ms": r["time_per_look_cpu_ms"]}
         for r in summary["baselines"]}}))
     return ExitCode.OK
 
@@ -345,8 +345,9 @@ def method_rows(cfg: BaselineConfig, views: Views, nest: tuple[float, float],
     rows, written = [], []
     for name, xy, nbytes, look, note in methods:
         preds = Predictions(pos, views.gaze_yaw_rad, xy, nest)
-        ms = median_time_ms(look, samples)
-        row = BaselineRow(name, preds.errors_deg, int(nbytes), ms, len(samples), note)
+        wall_ms, cpu_ms = median_time_ms(look, samples)
+        row = BaselineRow(name, preds.errors_deg, int(nbytes), wall_ms, cpu_ms, len(samples),
+                          note)
         paths, grid = method_figures(cfg.out_dir / name, views, preds, nest, name)
         rows.append({**row.as_dict(error_by_distance(preds)),
                      **(conv_summary(grid.conv) if grid is not None else no_flow(nest))})

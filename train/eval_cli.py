@@ -11,8 +11,10 @@ from pathlib import Path
 from homing.deploy.formats.cli import ExitCode, UsageError
 
 DESCRIPTION = ("Evaluate a trained run as in the paper: angular error at northward gaze on the "
-               "training locations and on an unseen grid, confidence, stream plots, Grad-CAM, "
-               "the landmark-array experiment. `homing-eval table ...` builds the seed-averaged "
+               "training locations and on an unseen grid (or, with --on-flight, on another "
+               "flight's locations), confidence, stream plots, Grad-CAM, the landmark-array "
+               "experiment. `homing-eval baselines ...` scores perfect memory and RIDF descent "
+               "beside it. `homing-eval table ...` builds the seed-averaged "
                "table and `homing-eval reproduce ...` all of the paper's experiments (see their "
                "--help).")
 

@@ -120,6 +120,7 @@ def test_baselines_on_their_own_flight_and_with_the_cnn(flights: dict[str, Path]
     assert rows["cnn"]["memory_bytes"] == 4 * 11010  # no model.onnx: fp32 parameters
     for r in rows.values():
         assert r["count"] == 8 and r["time_looks"] == 2 and r["time_per_look_ms"] > 0
+        assert r["time_per_look_cpu_ms"] > 0
         assert 0 <= r["error_deg_mean"] <= 180
         assert (out / r["method"] / "stream_plot.png").exists()  # the locations are a grid
     # the stub CNN's errors are those of homing-eval --on-flight on the same views
