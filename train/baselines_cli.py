@@ -401,4 +401,5 @@ def method_figures(out: Path, views: Views, preds: Any, nest: tuple[float, float
                           grid_convergence(views.grid, preds, mask), {})
     else:
         grid = as_grid_result(views.positions_ne, preds, preds)
-    return location_figures(out, grid, preds, nest, views.shade, title), grid
+    label = "unseen grid" if views.grid is not None else "flight locations"
+    return location_figures(out, grid, preds, nest, views.shade, title, label), grid

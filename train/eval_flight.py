@@ -146,16 +146,16 @@ def no_flow(nest: tuple[float, float]) -> dict[str, Any]:
 
 
 def location_figures(out: Path, grid: GridResult | None, preds: Predictions,
-                     nest: tuple[float, float], shade: tuple[figures.Obstacle, ...], title: str
-                     ) -> list[Path]:
+                     nest: tuple[float, float], shade: tuple[figures.Obstacle, ...], title: str,
+                     label: str = "flight locations") -> list[Path]:
     """The grid's maps and stream plot when the locations are a grid (as_grid_result), else
     the home vectors, errors and confidence at the scattered locations."""
     if grid is not None:
-        return grid_figures(out, map_data(grid, shade, title), grid)
+        return grid_figures(out, map_data(grid, shade, title), grid, grid_label=label)
     md = scatter_map_data(preds.positions_ned_m, nest, shade, title)
     return [
         figures.bearing_map(out / "bearing_map.png", md, preds.positions_ned_m,
-                            preds.home_vectors_ne(), every=1),
+                            preds.home_vectors_ne(), every=1, grid_label=label),
         figures.point_map(out / "error_map.png", md, preds.positions_ned_m, preds.errors_deg,
                           "angular error (northward gaze)", "error [deg]", 0, 180, "magma_r"),
         figures.point_map(out / "confidence_map.png", md, preds.positions_ned_m,

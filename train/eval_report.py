@@ -159,12 +159,14 @@ def map_data(result: GridResult, obstacles_: tuple[figures.Obstacle, ...], title
 
 def grid_figures(out: Path, md: figures.MapData, result: GridResult,
                  train_points_ne: np.ndarray | None = None,
-                 train_vectors_ne: np.ndarray | None = None) -> list[Path]:
+                 train_vectors_ne: np.ndarray | None = None, grid_label: str = "unseen grid"
+                 ) -> list[Path]:
     """The bearing, error and confidence maps and the stream plot of a scored grid."""
     preds = result.preds
     return [
         figures.bearing_map(out / "bearing_map.png", md, preds.positions_ned_m,
-                            preds.home_vectors_ne(), train_points_ne, train_vectors_ne),
+                            preds.home_vectors_ne(), train_points_ne, train_vectors_ne,
+                            grid_label=grid_label),
         figures.scalar_map(out / "error_map.png", md,
                            result.grid.as_image(preds.errors_deg, result.mask),
                            "angular error (northward gaze)", "error [deg]", 0, 180, "magma_r",

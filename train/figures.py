@@ -108,7 +108,8 @@ def _quiver(ax: Axes, m: MapData, points_ne: FloatArray, vectors_ne: FloatArray,
 
 def bearing_map(path: Path, m: MapData, grid_points_ne: FloatArray, grid_vectors_ne: FloatArray,
                 train_points_ne: FloatArray | None = None,
-                train_vectors_ne: FloatArray | None = None, every: int = 2) -> Path:
+                train_vectors_ne: FloatArray | None = None, every: int = 2,
+                grid_label: str = "unseen grid") -> Path:
     """Predicted home vectors (length = confidence) on the grid (every `every`-th point per
     axis) and at the training locations."""
     fig = Figure(figsize=(7, 7))
@@ -119,7 +120,7 @@ def bearing_map(path: Path, m: MapData, grid_points_ne: FloatArray, grid_vectors
     pick = ((idx // n_e) % every == 0) & ((idx % n_e) % every == 0)
     # An arrow of confidence 1 spans 0.8 of the plotted spacing.
     scale = 1.0 / (0.8 * spacing * every)
-    _quiver(ax, m, grid_points_ne[pick], grid_vectors_ne[pick], "#1565c0", "unseen grid", scale)
+    _quiver(ax, m, grid_points_ne[pick], grid_vectors_ne[pick], "#1565c0", grid_label, scale)
     if train_points_ne is not None and train_vectors_ne is not None and len(train_points_ne):
         _quiver(ax, m, train_points_ne, train_vectors_ne, "#ef6c00", "training locations",
                 scale)
