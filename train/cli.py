@@ -22,6 +22,8 @@ EVAL = CommandTable(
                           "the field kit's report of a flight log (homing.jsonl)"),
         "closed-loop": Command("homing.train.closed_loop",
                                "home from a ring of starts in the flight's world (no SITL)"),
+        "baselines": Command("homing.train.baselines_cli",
+                             "perfect memory and RIDF descent beside the CNN, same views"),
         "reproduce": Command("homing.train.reproduce",
                              "the paper's experiments in one command"),
     },

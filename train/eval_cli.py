@@ -12,8 +12,10 @@ from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
 
 DESCRIPTION = ("Evaluate a trained run as in the paper: angular error at northward gaze on the "
-               "training locations and on an unseen grid, confidence, stream plots, Grad-CAM, "
-               "the landmark-array experiment. `homing-eval table ...` builds the seed-averaged "
+               "training locations and on an unseen grid (or, with --on-flight, on another "
+               "flight's locations), confidence, stream plots, Grad-CAM, the landmark-array "
+               "experiment. `homing-eval baselines ...` scores perfect memory and RIDF descent "
+               "beside it. `homing-eval table ...` builds the seed-averaged "
                "table and `homing-eval reproduce ...` all of the paper's experiments (see their "
                "--help).")
 
@@ -50,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_conditions_argument(p, help="render the unseen grid under these field conditions "
                             f"(the homing's; the training views stay the flight's): "
                             f"{CONDITIONS_HELP}")
+    p.add_argument("--on-flight", type=Path, default=None, metavar="OTHER",
+                   help="score on every location of this other recorded or imported flight "
+                        "(unwarped with its own calibration, which must be the model's) "
+                        "instead of a rendered grid; needs no simulated world")
     p.add_argument("--no-gradcam", action="store_true", help="skip the Grad-CAM figure")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -60,20 +66,27 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch < 1:
         raise UsageError(f"--batch must be >= 1, got {args.batch}")
+    if args.on_flight is not None and (args.world or args.world_file or args.view_cache
+                                       or args.views != "panorama"):
+        raise UsageError("--on-flight scores the flight's own frames: --world, --world-file, "
+                         "--views and --view-cache do not apply")
     cfg = EvalConfig(run_dir=args.run, out_dir=args.out, flight_dir=args.flight,
                      grid_size_m=args.eval_size, grid_spacing_m=args.eval_grid,
                      world_kind=args.world, world_file=args.world_file,
                      compare_world=args.compare_world, views=args.views, batch_size=args.batch,
                      exclude_radius_m=args.exclude_radius, gradcam=not args.no_gradcam,
                      progress=not args.quiet, view_cache=args.view_cache, gazes=args.gazes,
-                     conditions=args.conditions)
+                     conditions=args.conditions, on_flight=args.on_flight)
     try:
         summary = evaluate_run(cfg)
     except (EvaluationError, OSError) as e:
         print(f"homing-eval: {e}", file=sys.stderr)
         return ExitCode.USAGE
-    keys = ("train_error_deg_mean", "train_error_deg_std", "eval_error_deg_mean",
-            "eval_error_deg_std", "confidence_mean", "convergence_offset_m",
-            "catchment_fraction")
+    keys: tuple[str, ...] = ("train_error_deg_mean", "train_error_deg_std",
+                             "eval_error_deg_mean", "eval_error_deg_std", "confidence_mean",
+                             "convergence_offset_m", "catchment_fraction")
+    if args.on_flight is not None:
+        keys = ("locations", "eval_error_deg_mean", "eval_error_deg_std",
+                "eval_error_deg_mean_all_gazes", "confidence_mean", "convergence_offset_m")
     print(json.dumps({"out": str(args.out), **{k: summary[k] for k in keys}}))
     return ExitCode.OK

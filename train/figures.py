@@ -108,7 +108,8 @@ def _quiver(ax: Axes, m: MapData, points_ne: FloatArray, vectors_ne: FloatArray,
 
 def bearing_map(path: Path, m: MapData, grid_points_ne: FloatArray, grid_vectors_ne: FloatArray,
                 train_points_ne: FloatArray | None = None,
-                train_vectors_ne: FloatArray | None = None, every: int = 2) -> Path:
+                train_vectors_ne: FloatArray | None = None, every: int = 2,
+                grid_label: str = "unseen grid") -> Path:
     """Predicted home vectors (length = confidence) on the grid (every `every`-th point per
     axis) and at the training locations."""
     fig = Figure(figsize=(7, 7))
@@ -119,7 +120,7 @@ def bearing_map(path: Path, m: MapData, grid_points_ne: FloatArray, grid_vectors
     pick = ((idx // n_e) % every == 0) & ((idx % n_e) % every == 0)
     # An arrow of confidence 1 spans 0.8 of the plotted spacing.
     scale = 1.0 / (0.8 * spacing * every)
-    _quiver(ax, m, grid_points_ne[pick], grid_vectors_ne[pick], "#1565c0", "unseen grid", scale)
+    _quiver(ax, m, grid_points_ne[pick], grid_vectors_ne[pick], "#1565c0", grid_label, scale)
     if train_points_ne is not None and train_vectors_ne is not None and len(train_points_ne):
         _quiver(ax, m, train_points_ne, train_vectors_ne, "#ef6c00", "training locations",
                 scale)
@@ -141,6 +142,19 @@ def scalar_map(path: Path, m: MapData, image: FloatArray, title: str, label: str
         x, y = m.rel(train_points_ne)
         ax.plot(x, y, "k.", markersize=3, zorder=5, label="training locations")
         ax.legend(loc="upper right", fontsize=8)
+    _frame(ax, m, title, filled=False)
+    return _save(fig, path)
+
+
+def point_map(path: Path, m: MapData, points_ne: FloatArray, values: FloatArray, title: str,
+              label: str, vmin: float, vmax: float, cmap: str) -> Path:
+    """A value per scattered location (e.g. a spiral flight's), as coloured dots."""
+    fig = Figure(figsize=(7, 6))
+    ax = fig.add_subplot()
+    x, y = m.rel(points_ne)
+    sc = ax.scatter(x, y, c=np.asarray(values), vmin=vmin, vmax=vmax, cmap=cmap, s=36,
+                    edgecolors="k", linewidths=0.3, zorder=5)
+    fig.colorbar(sc, ax=ax, label=label, shrink=0.85)
     _frame(ax, m, title, filled=False)
     return _save(fig, path)
 
