@@ -147,11 +147,12 @@ class Views:
 
 
 def grid_views(cfg: BaselineConfig, flight: Any, scores: Any, radius: float) -> Views:
+    from homing.deploy.formats.progress import Progress
     from homing.deploy.ridf import view_code
     from homing.deploy.view_memory import nest_difference
     from homing.train.eval_report import obstacles
     from homing.train.eval_run import world_for
-    from homing.train.eval_scoring import _progress, eval_grid
+    from homing.train.eval_scoring import eval_grid
     from homing.train.eval_views import (
         cached_batches,
         camera_height_m,
@@ -171,8 +172,8 @@ def grid_views(cfg: BaselineConfig, flight: Any, scores: Any, radius: float) -> 
     points = grid.points_ne()
     mask = away_from_nest(points, nest, radius)
     positions = points[mask]
-    bar = _progress(len(positions), "views", cfg.progress)
-    update = bar.update if bar else None
+    bar = Progress(len(positions), "views", unit="views", enabled=cfg.progress)
+    update = bar.update
 
     def make_render():
         return view_renderer(world, lens, origin, cfg.views, height)
@@ -183,10 +184,9 @@ def grid_views(cfg: BaselineConfig, flight: Any, scores: Any, radius: float) -> 
                                  cfg.batch_size, [], {}, update)
     else:
         batches = render_batches(make_render(), positions, cfg.batch_size, progress=update)
-    for batch in batches:
-        scores.add(batch)
-    if bar:
-        bar.close()
+    with bar:
+        for batch in batches:
+            scores.add(batch)
     diff = np.empty(len(points))
     diff[mask] = scores.nest_diff
     render = make_render() if (~mask).any() else None
