@@ -226,21 +226,20 @@ def decide_look_by_view(look: Look, north_m: float, east_m: float, cfg: LookRule
                         ) -> LookDecision:
     """Homing by view (refine.py): home when the look matches the nest view closely enough or
     localises at the nest, a straight step to the nest from where it localises near home, and
-    farther out the network's bearing with an adaptive step. The network's low confidence
-    holds only far out: near home its confidence collapses by design and the views decide."""
+    farther out the network's bearing with an adaptive step. A look below --min-confidence
+    does not hold: near home the network's confidence collapses by design and the views
+    decide; farther out the best-matching stored view's home direction stands in."""
     if look.panorama is None:
         raise ValueError("homing by view needs the look's panorama")
     reason = look_refusal(look, cfg.min_confidence)
     if reason and "low confidence" not in reason:
         return LookDecision(HOLD, reason, None, None)
     d = decide_by_view(view, look.panorama, (north_m, east_m), look.gaze_yaw_rad,
-                       look.relative_rad, cfg.step_m, origin_ne)
+                       look.relative_rad, cfg.step_m, origin_ne, confident=reason is None)
     evidence = {"mode": d.mode, **d.evidence}
     if d.arrived:
         where = ("localised at the nest" if "nest_offset_n_m" in d.evidence else
                  f"nest difference {d.nest_ratio:.2f} x its 1 m value")
         return LookDecision(ARRIVED, None, f"home by view: {where}", None, evidence)
-    if reason and d.mode == "network":
-        return LookDecision(HOLD, reason, None, None, evidence)
     return LookDecision(STEP, None, None, StepPlan(d.yaw_rad, d.target_ne[0], d.target_ne[1]),
                         evidence)

@@ -15,7 +15,8 @@ the rotational image difference, RIDF, grows with the distance between two views
   learning flight's own pairs of views (`difference_profile`, `localise`). The step goes
   from there straight to the nest; a position within `arrive_m` of it is home;
 - farther out: the network's bearing, with a step of `far_fraction` of the best-matching
-  stored view's distance from the nest (an adaptive step, at least --step-m).
+  stored view's distance from the nest (an adaptive step, at least --step-m); where the
+  network is unsure (below --min-confidence), that stored view's own home direction.
 
 Measured in an offline closed loop (12 starts 5 m out, forest seeds 1-2, spiral and grid):
 12/12 home every time, 9 looks on average, 0.05-0.08 m from the nest (docs/homing.md).
@@ -186,16 +187,20 @@ class ViewDecision:
     arrived: bool
     yaw_rad: float
     target_ne: tuple[float, float]
-    mode: str                  # "network", "localised" or "arrived"
+    mode: str                  # "network", "memory", "localised" or "arrived"
     nest_ratio: float
     evidence: dict[str, float]
 
 
 def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, float],
                    gaze_yaw_rad: float, relative_rad: float, step_m: float,
-                   origin_ne: tuple[float, float] | None = None) -> ViewDecision:
+                   origin_ne: tuple[float, float] | None = None, confident: bool = True
+                   ) -> ViewDecision:
     """One look's decision (module docstring). The look was taken at `here_ne` (local NED
-    estimate); a step starts at `origin_ne` (decisions.step_origin's choice; None: here)."""
+    estimate); a step starts at `origin_ne` (decisions.step_origin's choice; None: here).
+    `confident`: the network's answer passed --min-confidence; when it did not, far from home
+    the best-matching stored view's home direction stands in for it ("memory"), so that a
+    vehicle parked where the network is unsure does not hold for ever."""
     cfg = view.config
     code = view_code(panorama)
     ratio = nest_difference(code, view.memory, view.nest_ref) / view.calibration.d1
@@ -217,10 +222,14 @@ def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, fl
             "localised"
     else:
         yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
-        if view.adaptive_step:
-            far = best_match(code, view.memory, view.refs).distance_m
-            evidence["match_distance_m"] = round(far, 3)
-            length = float(np.clip(cfg.far_fraction * far, step_m, cfg.max_far_step_m))
+        if view.adaptive_step or not confident:
+            match = best_match(code, view.memory, view.refs)
+            evidence["match_distance_m"] = round(match.distance_m, 3)
+            if not confident:
+                yaw, mode = float(cv.wrap_angle(gaze_yaw_rad + match.relative_rad)), "memory"
+            if view.adaptive_step:
+                length = float(np.clip(cfg.far_fraction * match.distance_m, step_m,
+                                       cfg.max_far_step_m))
     target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
     return ViewDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
                         mode, ratio, evidence)

@@ -166,9 +166,16 @@ def test_decide_look_by_view(forest: tuple[Renderer, np.ndarray], memory: ViewMe
                        LookHistory(), _Rules(), None, view)
     assert home.decision == ARRIVED and home.view and home.view["mode"] == "arrived"
     far = render(forest, (0.0, 2.0), 0.0)
-    held = decide_look(_look(-math.pi / 2, 0.1, far), 0.0, 2.0, LookHistory(), _Rules(), None,
-                       view)
-    assert held.decision == HOLD and "low confidence" in (held.refusal or "")
+    # the network unsure 2 m out (its answer points the wrong way): the best-matching stored
+    # view's home direction (west) stands in, instead of holding for ever
+    unsure = decide_look(_look(math.pi / 2, 0.1, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                         view)
+    assert unsure.decision == STEP and unsure.view and unsure.view["mode"] == "memory"
+    assert unsure.plan is not None
+    assert abs(cv.wrap_angle(unsure.plan.yaw_rad + math.pi / 2)) < math.radians(25)
+    broken = decide_look(_look(float("nan"), 0.9, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                         view)
+    assert broken.decision == HOLD and "non-finite" in (broken.refusal or "")
     step = decide_look(_look(-math.pi / 2, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(), None,
                        view)
     assert step.decision == STEP and step.plan is not None
