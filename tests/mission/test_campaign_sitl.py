@@ -5,7 +5,9 @@ from the nest in the landmarks world (seed 1: three trees, the reduced world), t
 each a `homing-sitl run` vehicle flown to its start by the campaign's ground-station script and
 homed by `homing-onboard` against the 240 px camera stream, with one shared small network
 (data/campaign_model.onnx: the spiral, homing-train --preset paper, fp32). Home = the SITL
-truth within 0.25 m of the nest, as in the full campaigns.
+truth within 0.25 m of the nest, as in the full campaigns. The campaign homes by view (its
+default `--method view`: the rendered learning flight kept as a view memory), so the vehicle
+must also declare its own arrival there, and never farther out.
 
 The network is trained once and kept (training it here would take most of the suite's time
 budget). If the world or the renderer changes under it, the first test says so; then run
@@ -98,7 +100,10 @@ def test_reduced_campaign_brings_three_of_four_home(tmp_path: Path) -> None:
         assert o["steps_total"] <= 40 and o["path_length_m"] >= 2.5
     home = [x["outcome"]["steps"] for x in summary["results"] if x["outcome"]["success"]]
     assert summary["mean_steps"] == pytest.approx(sum(home) / len(home), abs=0.01)
-    assert 8 <= summary["mean_steps"] <= 30   # 3 m at 0.25 m a step is at least 12
+    # homing by view (the default): steps of up to 0.9 m far out, then straight to the nest
+    # from where the look localises; 3 m take at least 3 steps, the paper's 0.25 m ones 12
+    assert 3 <= summary["mean_steps"] <= 15
+    assert summary["arrived_home"] >= 3 and summary["false_arrivals"] == 0
     assert f"{summary['successes']} of 4 home" in r.stdout
     report = (out / "report.md").read_text()
     assert "| paper | 12 | 10 | 33.5 |" in report and (out / "campaign.png").stat().st_size > 0
