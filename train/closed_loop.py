@@ -3,7 +3,7 @@ simulated world, without the SITL vehicle: a kinematic closed loop for ablations
 
     homing-eval closed-loop FLIGHT --model model.onnx [--method view|network|paper]
         [--memory memory.npz] [--gazes K] [--starts 12] [--radius 5] [--max-steps 60]
-        [--jpeg 90] [--out result.json]
+        [--jpeg 90] [--conditions clear|overcast|evening|field|FILE] [--out result.json]
 
 Each look renders the raw frame at the true pose (sitl.render, the flight's world, JPEG-coded
 as the SITL camera stream is), runs the onboard pipeline (deploy.pipeline: unwarp, engine) and
@@ -42,6 +42,7 @@ from homing.deploy.pipeline import Pipeline
 from homing.deploy.refine import ViewHoming
 from homing.deploy.unwarp import to_gray
 from homing.deploy.view_memory import memory_from_flight
+from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
 
 SUCCESS_RADIUS_M = 0.25   # as homing-sitl campaign judges a run
 DESCRIPTION = ("Home from a ring of starting points in the learning flight's simulated world "
@@ -60,6 +61,7 @@ class LoopConfig:
     position_noise_m: float = 0.01
     seed: int = 0
     fixed_step: bool = False      # view: the fixed 0.25 m step far out (no adaptive step)
+    conditions: str = "clear"     # the homing's field conditions (sitl/conditions.py)
 
 
 def starting_points(count: int, radius_m: float) -> np.ndarray:
@@ -70,6 +72,7 @@ def starting_points(count: int, radius_m: float) -> np.ndarray:
 
 def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
              memory_path: Path | None = None) -> dict[str, Any]:
+    from homing.sitl.conditions import load_conditions
     from homing.sitl.render import CameraPose, Renderer
     from homing.sitl.world import World
     from homing.train.eval_views import camera_height_m
@@ -79,7 +82,8 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
     if flight.meta.origin_enu_m is None or flight.meta.world is None:
         raise UsageError(f"{flight_dir}: not a simulated flight (no world to home in)")
     world = World.from_dict(flight.meta.world, str(flight_dir / "meta.json"))
-    renderer, height = Renderer(world, lens), camera_height_m(flight)
+    renderer = Renderer(world, lens, conditions=load_conditions(cfg.conditions))
+    height = camera_height_m(flight)
     origin = np.asarray(flight.meta.origin_enu_m, dtype=np.float64)
     nest = np.asarray(flight.meta.nest_ned_m, dtype=np.float64)
     pipeline = Pipeline(lens, InferenceEngine(model, lens), gazes=cfg.gazes)
@@ -92,9 +96,10 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
     mount = math.radians(lens.yaw_offset_deg)
     rng = np.random.default_rng(cfg.seed)
 
-    def frame(ne: np.ndarray, yaw: float) -> np.ndarray:
+    def frame(ne: np.ndarray, yaw: float, index: int) -> np.ndarray:
         east, north = np.asarray(cv.enu_from_ned(ne)) + origin
-        raw = renderer.raw(CameraPose(float(east), float(north), yaw, height))
+        raw = renderer.raw(CameraPose(float(east), float(north), yaw, height), frame_index=index,
+                           time_s=index / 2.0)
         ok, buf = cv2.imencode(".jpg", raw, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
         return to_gray(cv2.imdecode(buf, cv2.IMREAD_COLOR))
 
@@ -104,7 +109,7 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
         history, steps, looks, outcome, modes = LookHistory(), 0, 0, "max_steps", []
         while steps < cfg.max_steps and looks < 3 * cfg.max_steps:
             looks += 1
-            look = pipeline.look(frame(pos, yaw), yaw)
+            look = pipeline.look(frame(pos, yaw, 1000 * i + looks), yaw)
             d = decide_look(look, float(pos[0]), float(pos[1]), history, rules, None, view)
             modes.append((d.view or {}).get("mode", "network"))
             if d.decision == ARRIVED:
@@ -123,6 +128,7 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
                      "modes": modes})
     home = [r for r in runs if r["home"]]
     return {"flight": str(flight_dir), "model": str(model), "method": cfg.method,
+            "conditions": cfg.conditions,
             "gazes": cfg.gazes, "world_seed": world.seed, "runs": len(runs),
             "home": len(home),
             "false_arrivals": sum(r["outcome"] == "arrived" and not r["home"] for r in runs),
@@ -147,6 +153,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--position-noise", type=float, default=0.01, metavar="M",
                    help="rest error of a reached target (0.01 m)")
     p.add_argument("--seed", type=int, default=0, help="starting yaws and noise (0)")
+    add_conditions_argument(p, help="render the homing under these field conditions (the "
+                            f"learning flight keeps its own): {CONDITIONS_HELP}")
     p.add_argument("--fixed-step", action="store_true",
                    help="view: fixed 0.25 m steps far out (the ablation without the adaptive "
                         "step)")
@@ -163,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--starts, --max-steps >= 1; --radius > 0; --jpeg 1-100; "
                          "--position-noise >= 0")
     cfg = LoopConfig(args.method, args.gazes, args.starts, args.radius, args.max_steps,
-                     args.jpeg, args.position_noise, args.seed, args.fixed_step)
+                     args.jpeg, args.position_noise, args.seed, args.fixed_step,
+                     args.conditions)
     try:
         result = run_loop(args.flight, args.model, cfg, args.memory)
     except (FlightError, ViewMemoryError, ValueError) as e:
