@@ -44,7 +44,6 @@ from homing.deploy.unwarp import to_gray
 from homing.deploy.view_memory import memory_from_flight
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
 
-SUCCESS_RADIUS_M = 0.25   # as homing-sitl campaign judges a run
 DESCRIPTION = ("Home from a ring of starting points in the learning flight's simulated world "
                "through the onboard pipeline and decisions (no SITL vehicle): an ablation "
                "of the homing method.")
@@ -64,15 +63,11 @@ class LoopConfig:
     conditions: str = "clear"     # the homing's field conditions (sitl/conditions.py)
 
 
-def starting_points(count: int, radius_m: float) -> np.ndarray:
-    """(count, 2) (north, east) offsets from the nest, the first due north (as the campaign)."""
-    a = 2 * math.pi * np.arange(count) / count
-    return np.stack([radius_m * np.cos(a), radius_m * np.sin(a)], axis=1)
-
-
 def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
              memory_path: Path | None = None) -> dict[str, Any]:
+    from homing.sitl.campaign import starting_points_ne
     from homing.sitl.conditions import load_conditions
+    from homing.sitl.mission import SUCCESS_RADIUS_M
     from homing.sitl.render import CameraPose, Renderer
     from homing.sitl.world import World
     from homing.train.eval_views import camera_height_m
@@ -104,7 +99,7 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
         return to_gray(cv2.imdecode(buf, cv2.IMREAD_COLOR))
 
     runs = []
-    for i, start in enumerate(starting_points(cfg.starts, cfg.radius_m)):
+    for i, start in enumerate(starting_points_ne(cfg.starts, cfg.radius_m)):
         pos, yaw = nest + start, float(rng.uniform(-math.pi, math.pi))
         history, steps, looks, outcome, modes = LookHistory(), 0, 0, "max_steps", []
         while steps < cfg.max_steps and looks < 3 * cfg.max_steps:
