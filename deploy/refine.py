@@ -18,8 +18,8 @@ the rotational image difference, RIDF, grows with the distance between two views
   stored view's distance from the nest (an adaptive step, at least --step-m); where the
   network is unsure (below --min-confidence), that stored view's own home direction.
 
-Measured in an offline closed loop (12 starts 5 m out, forest seeds 1-2, spiral and grid):
-12/12 home every time, 9 looks on average, 0.05-0.08 m from the nest (docs/homing.md).
+What it gains over the paper's loop, in SITL campaigns and in closed loops over forest seeds
+1-3: docs/homing.md.
 """
 
 from __future__ import annotations
@@ -78,6 +78,8 @@ class DifferenceProfile:
 
 def difference_profile(memory: ViewMemory, max_r_m: float = 2.0, bin_m: float = 0.1,
                        anchors: NDArray | None = None) -> DifferenceProfile:
+    """The profile of the pairs among `anchors` (default: the views within `max_r_m` of the
+    nest) at most `max_r_m` apart, in `bin_m` bins of at least two pairs."""
     idx = np.flatnonzero(memory.distances_m <= max_r_m) if anchors is None else anchors
     r_all, d_all = [], []
     for a in idx:
@@ -101,6 +103,9 @@ def difference_profile(memory: ViewMemory, max_r_m: float = 2.0, bin_m: float = 
         if sel.sum() >= 2:
             centres.append(float(np.median(r[sel])))
             medians.append(float(np.median(d[sel])))
+    if not centres:
+        raise ViewMemoryError(f"view memory: too few pairs of views within {max_r_m} m of each "
+                              f"other for a difference profile")
     return DifferenceProfile(np.asarray(centres), np.maximum.accumulate(np.asarray(medians)))
 
 
