@@ -21,13 +21,15 @@ $(INSTALLED): pyproject.toml constraints.txt
 	$(PIP) install -q --no-deps 'MAVProxy==1.8.75'
 	touch $(INSTALLED)
 
+# Two workers (pytest-xdist), a test file to a worker (its module fixtures stay together): the
+# SITL tests wait on real time more than they compute, so two at once halve the wall time.
 test: $(INSTALLED)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 # The quick subset: everything but the tests marked slow (SITL missions, subprocess SITL runs,
 # the aarch64 emulation). `make test` runs them all.
 test-quick: $(INSTALLED)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 # qemu-user + an aarch64 Python with onnxruntime in .emu-aarch64/ (Debian and PyPI packages,
 # nothing installed into the system), for tests/export/test_export_aarch64.py, which skips

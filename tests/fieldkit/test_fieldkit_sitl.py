@@ -118,6 +118,8 @@ class Pilot:
             assert time.monotonic() < deadline, "no position from the SITL"
             time.sleep(0.1)
         assert self.v.set_mode("GUIDED").accepted
+        if -(self.v.telemetry().down_m or 0.0) >= ALT_M - 0.3:
+            return   # still in the air from an earlier flight of this module's vehicle
         assert self.v.arm().accepted
         assert self.v.takeoff(ALT_M).accepted
         while -(self.v.telemetry().down_m or 0.0) < ALT_M - 0.1:
