@@ -31,6 +31,7 @@ LOITER_MODE: Final = 5
 MODE_NAMES: Final = {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND"}
 TYPE_MASK_POSITION_YAW: Final = 2552   # 0x09F8: x, y, z and yaw used; velocity, accel, rate not
 TELEMETRY_HZ: Final = 20.0
+ON_GROUND_M: Final = 0.3          # below this height above the origin the vehicle is landed
 
 
 class GcsError(RuntimeError):
@@ -71,10 +72,13 @@ class GcsDriver:
         self._acks: list[Any] = []
         self.texts: list[str] = []
         self._stop = threading.Event()
-        if master.wait_heartbeat(timeout=timeout_s) is None:
+        heartbeat = master.wait_heartbeat(timeout=timeout_s)
+        if heartbeat is None:
             raise GcsError(f"no heartbeat from the vehicle within {timeout_s:g} s")
+        self.autopilot = int(heartbeat.autopilot)   # MAV_AUTOPILOT_*: ArduPilot 3, PX4 12
         self.target_system = master.target_system or 1
         self.target_component = master.target_component or 1
+        self._handle(heartbeat)   # the mode and arming state are known from the start
         self._thread = threading.Thread(target=self._receive, name="gcs-rx", daemon=True)
         self._thread.start()
         for msg_id in (MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ATTITUDE):
@@ -177,10 +181,25 @@ class GcsDriver:
                        custom_mode)
 
     def guided_takeoff(self, altitude_m: float, timeout_s: float = 30.0) -> GcsView:
-        """GUIDED, arm, take off to `altitude_m` above the origin, wait until there."""
-        self.wait_view(timeout_s)
-        self.set_mode(GUIDED_MODE)
-        self._accepted("arming", MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        """GUIDED, arm, take off to `altitude_m` above the origin, wait until there.
+
+        A vehicle already armed is taken only as this script left it, in GUIDED (then it
+        climbs or descends to `altitude_m` where it is); armed in any other mode a pilot
+        has it, and nothing is sent. A PX4 vehicle is refused: GUIDED and this takeoff are
+        ArduCopter's (PX4's custom modes and OFFBOARD stream differ)."""
+        view = self.wait_view(timeout_s)
+        if self.autopilot == MAV.MAV_AUTOPILOT_PX4:
+            raise GcsError("the vehicle is PX4: this ground-station script flies ArduCopter's "
+                           "GUIDED only (docs/mission.md)")
+        if view.armed and view.mode != "GUIDED":
+            raise GcsError(f"the vehicle is armed in {view.mode}: a pilot has it; "
+                           "not taking over")
+        if view.armed and -view.down_m > ON_GROUND_M:   # airborne, as this script left it
+            target = NedTarget(view.north_m, view.east_m, -altitude_m, view.yaw_rad)
+            return self.wait_arrived(target, tol_m=0.1, timeout_s=timeout_s)
+        if not view.armed:
+            self.set_mode(GUIDED_MODE)
+            self._accepted("arming", MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         self._accepted("takeoff", MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m)
         return _wait(lambda: _reached_altitude(self.view(), altitude_m), timeout_s,
                      f"takeoff to {altitude_m} m not reached within {timeout_s:g} s")

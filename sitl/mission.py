@@ -43,6 +43,7 @@ from homing.deploy.formats.learning_flight import FlightMeta, FlightPose, Flight
 from homing.deploy.formats.truth import TruthRecord, read_truth
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument, conditions_spec
 from homing.sitl.gcs_driver import GcsDriver, GcsError, NedTarget
+from homing.sitl.mission_external import listen_address, start_external
 from homing.sitl.mission_tools import ToolError, ToolProcess, run_tool
 from homing.sitl.patterns import grid_offsets, spiral_offsets
 from homing.sitl.process import SitlError, SitlProcess
@@ -94,6 +95,8 @@ class MissionConfig:
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()     # passed through to homing-onboard
     method: str = "view"                   # homing-onboard --method (view needs a memory)
+    autopilot: str | None = None           # an external autopilot's udpin: URL (no stub)
+    pattern_points: int | None = None      # fly only the pattern's first N points
 
     def __post_init__(self) -> None:
         checks = [
@@ -113,9 +116,14 @@ class MissionConfig:
             (0 <= self.learning_speed_mps <= 3,
              f"--learning-speed {self.learning_speed_mps}: 0 (hover) to 3 m/s"),
         ]
+        if self.pattern_points is not None:
+            checks.append((self.pattern_points >= 3,
+                           f"--pattern-points {self.pattern_points}: must be >= 3"))
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        if self.autopilot is not None:
+            listen_address(self.autopilot)   # a ValueError saying which URLs serve
 
     def direction_rad(self) -> float:
         """The outbound direction, NED yaw (seeded, so a mission is repeatable)."""
@@ -204,12 +212,42 @@ def start_sitl(folder: Path, cfg: MissionConfig, *, drift: str, start_enu_m: tup
         (folder / "sitl.log").write_text(sitl.stderr, encoding="utf-8")
 
 
+STUB_TRUTH: Final = {"source": "homing-sitl run --truth",
+                     "note": "the simulated vehicle's true pose (the stub's own)"}
+
+
+@contextmanager
+def start_vehicle(folder: Path, cfg: MissionConfig, world: World, *, drift: str,
+                  conditions: str) -> Iterator[Any]:
+    """The vehicle of a stage: a `homing-sitl run` started here, or with `--autopilot` the
+    external autopilot (never rebooted, its drift its own) with a follow camera. Either has
+    `.peer_urls` (ground station, onboard tool), `.camera_url`, `.truth_path`, and
+    folder/calib.yaml and folder/truth.jsonl."""
+    if cfg.autopilot is None:
+        with start_sitl(folder, cfg, drift=drift, conditions=conditions) as sitl:
+            yield sitl
+        return
+    nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
+    with start_external(cfg.autopilot, folder, world=cfg.world, seed=cfg.seed,
+                        origin_enu_m=nest, camera_size=cfg.camera_size,
+                        camera_fps=cfg.camera_fps, conditions=conditions) as vehicle:
+        yield vehicle
+
+
+def truth_info(vehicle: Any) -> dict[str, Any]:
+    """Where a stage's truth.jsonl came from (the summary says it)."""
+    info = getattr(vehicle, "truth_info", None)
+    return info() if info is not None else dict(STUB_TRUTH)
+
+
 # --- stage 1: the learning flight -----------------------------------------------------------
 
 
-def pattern_offsets_ne(pattern: str) -> NDArray[np.float64]:
-    """The learning points, (north, east) metres from the nest (sitl/patterns.py)."""
-    return spiral_offsets() if pattern == "spiral" else grid_offsets()
+def pattern_offsets_ne(pattern: str, points: int | None = None) -> NDArray[np.float64]:
+    """The learning points, (north, east) metres from the nest (sitl/patterns.py); the
+    first `points` of them when given (a short flight, for tests)."""
+    offsets = spiral_offsets() if pattern == "spiral" else grid_offsets()
+    return offsets if points is None else offsets[:points]
 
 
 @dataclass(frozen=True)
@@ -345,10 +383,13 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
         return json.loads((folder / "learning.json").read_text())
     for stale in ("recorded", "flight"):
         shutil.rmtree(folder / stale, ignore_errors=True)
-    offsets = pattern_offsets_ne(cfg.pattern)
+    offsets = pattern_offsets_ne(cfg.pattern, cfg.pattern_points)
     nest = tuple(float(v) for v in world.nest_enu_m)
-    say(f"starting the vehicle at the nest {nest} ({cfg.world}, seed {cfg.seed})")
-    with start_sitl(folder, cfg, drift="none", conditions=cfg.learning_conditions) as sitl:
+    say(f"starting the vehicle at the nest {nest} ({cfg.world}, seed {cfg.seed})"
+        if cfg.autopilot is None else
+        f"the autopilot at {cfg.autopilot}, its EKF origin at the nest {nest}")
+    with start_vehicle(folder, cfg, world, drift="none",
+                       conditions=cfg.learning_conditions) as sitl:
         recorder = ToolProcess("homing-onboard", [
             "record", "--mavlink", sitl.peer_urls[1], "--camera", sitl.camera_url,
             "--calib", folder / "calib.yaml", "--out", folder / "recorded", "--nest", "0,0",
@@ -370,15 +411,18 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
                 raise ToolError(f"homing-onboard record stopped early: {recorder.tail()}")
         finally:
             code = recorder.stop()
+        truth = truth_info(sitl)
         if code != 0:
             raise ToolError(f"homing-onboard record exited with {code}: {recorder.tail()}")
     write_json(folder / "waypoints.json", [asdict(w) for w in waypoints])
     say("selecting the views at the learning points")
     info = select_views(folder / "recorded", waypoints, folder / "flight",
                         {"pattern": cfg.pattern, "altitude_m": cfg.altitude_m,
-                         "flown_in": "homing-sitl run (GUIDED, homing-sitl mission)"},
+                         "flown_in": (f"the autopilot at {cfg.autopilot}" if cfg.autopilot
+                                      else "homing-sitl run") + " (GUIDED, homing-sitl mission)"},
                         world, nest)
     info.update(t_start_s=t_start, t_end_s=t_end, flight_time_s=round(t_end - t_start, 1),
+                truth=truth,
                 calibration_hash=calibration_hash(load_calibration(folder / "calib.yaml")))
     if not cfg.keep_recording:
         shutil.rmtree(folder / "recorded")
@@ -550,8 +594,8 @@ def stage_homing(cfg: MissionConfig, world: World, model: Path, learning: dict[s
     nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
     with ExitStack() as stack:
         with say.stage_of(STAGES[2], times):
-            sitl = stack.enter_context(start_sitl(folder, cfg, drift=cfg.drift,
-                                                  conditions=cfg.homing_conditions))
+            sitl = stack.enter_context(start_vehicle(folder, cfg, world, drift=cfg.drift,
+                                                     conditions=cfg.homing_conditions))
             calib = folder / "calib.yaml"
             if calibration_hash(load_calibration(calib)) != learning["calibration_hash"]:
                 raise ValueError(f"{calib}: the vehicle's camera calibration differs from the "
@@ -564,6 +608,7 @@ def stage_homing(cfg: MissionConfig, world: World, model: Path, learning: dict[s
         with say.stage_of(STAGES[3], times):
             run = visual_homing(sitl, model, calib, folder, cfg.max_steps, nest, say,
                                 cfg.onboard_args, cfg.method, memory)
+        run["truth"] = truth_info(sitl)
     return {**legs, **run}
 
 
@@ -649,8 +694,18 @@ def mission_outcome(cfg: MissionConfig, world: World, homing: dict[str, Any]) ->
                          "odometry_error_m": round(float(np.hypot(*(start_est - start_true))),
                                                    4)},
         "outbound_direction_deg": round(math.degrees(cfg.direction_rad()), 2),
+        "truth": {"homing": homing.get("truth", STUB_TRUTH),
+                  "learning": _learning_truth(cfg.out / "learning" / "learning.json")},
+        "autopilot": cfg.autopilot or "homing-sitl run (started by the mission)",
         "plot": str(plot),
     }
+
+
+def _learning_truth(learning_json: Path) -> dict[str, Any]:
+    try:
+        return dict(json.loads(learning_json.read_text()).get("truth", STUB_TRUTH))
+    except (OSError, ValueError):
+        return dict(STUB_TRUTH)
 
 
 # --- CLI ------------------------------------------------------------------------------------
@@ -711,17 +766,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "nest (0.8); 0: stop and hover at each point (slower, about 4 min)")
     p.add_argument("--keep-recording", action="store_true",
                    help="keep the raw recorded learning flight (learning/recorded)")
+    p.add_argument("--pattern-points", type=int, default=None, metavar="N",
+                   help="fly only the pattern's first N points (a short flight; default all)")
+    p.add_argument("--autopilot", default=None, metavar="URL",
+                   help="fly an autopilot started elsewhere (ArduPilot SITL, PX4 SITL, "
+                        "homing-sitl run) whose MAVLink arrives at udpin:HOST:PORT, with a "
+                        "follow camera, instead of starting homing-sitl run; --drift is then "
+                        "the autopilot's own (docs/mission.md)")
 
 
 def config_from_args(args: argparse.Namespace) -> MissionConfig:
     return MissionConfig(
         out=args.out, world=args.world, seed=args.seed, pattern=args.pattern,
         outbound_m=args.outbound_m, direction_deg=args.direction_deg,
-        inbound_stop=args.inbound_stop, edge_m=args.edge_m, drift=args.drift,
+        inbound_stop=args.inbound_stop, edge_m=args.edge_m,
+        drift=args.drift if args.autopilot is None else "the autopilot's own",
         preset=args.preset, int8=args.int8, train_seed=args.train_seed,
         max_steps=args.max_steps, camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
         learning_speed_mps=args.learning_speed, quiet=args.quiet, method=args.method,
+        autopilot=args.autopilot, pattern_points=args.pattern_points,
         learning_conditions=conditions_pair(args)[0], homing_conditions=conditions_pair(args)[1])
 
 
@@ -736,6 +800,8 @@ def print_outcome(summary: dict[str, Any], out: Path) -> None:
     print(f"{verdict}: {steps} steps, final distance {o['final_distance_m']:.2f} m "
           f"(closest {o['min_distance_m']:.2f} m), path {o['path_length_m']:.1f} m, "
           f"homing {o['time_s']:.0f} s, mission {summary['time_s']:.0f} s")
+    truth = summary.get("truth", {}).get("homing", {})
+    print(f"truth: {truth.get('source')} ({truth.get('note')})")
     print(f"summary: {out / 'summary.json'}\nplot: {summary['plot']}")
 
 
