@@ -1,0 +1,83 @@
+"""SITL: `homing-sitl mission --autopilot URL` against an autopilot it did not start.
+
+The stand-in autopilot is a `homing-sitl run` started here (landmarks world, no drift, no
+camera of its own), sending its MAVLink to a UDP port as MAVProxy's --out would; the mission
+gets that port as `--autopilot udpin:...`. A short mission: the spiral's first 24 points,
+240 px follow camera, `--preset fast`, 2 m out and back to 1 m, 3 homing steps. Checked: every
+stage ran, against that process (its own truth file shows the flight), with no simulator of
+the mission's own; the truth source is reported; the mission's truth from the link agrees
+with the stand-in's own truth where the vehicle rests.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from homing.deploy.formats.truth import read_truth
+from homing.sitl.mission import STAGES
+from homing.sitl.pose_follow import ESTIMATE
+from homing.sitl.process import SitlProcess
+from homing.sitl.world import build_world
+
+pytestmark = pytest.mark.slow
+
+
+def stub_position_at(records: list, t_s: float) -> tuple[float, float]:
+    times = np.array([r.t_s for r in records])
+    i = int(np.clip(np.searchsorted(times, t_s), 0, len(records) - 1))
+    return records[i].east_m, records[i].north_m
+
+
+@pytest.mark.timeout(240)
+def test_mission_against_an_external_autopilot(tmp_path: Path) -> None:
+    nest = build_world("landmarks", seed=1).nest_enu_m
+    out = tmp_path / "m"
+    with SitlProcess("--drift", "none", world="landmarks", peers=1, camera=False) as stub:
+        url = "udpin:" + stub.mavlink_urls[0].split(":", 1)[1]
+        r = subprocess.run(
+            [sys.executable, "-m", "homing.sitl.cli", "mission", "--autopilot", url,
+             "--world", "landmarks", "--pattern", "spiral", "--pattern-points", "24",
+             "--camera-size", "240", "--preset", "fast", "--outbound-m", "2",
+             "--direction-deg", "90", "--edge-m", "1", "--max-steps", "3", "--out", str(out)],
+            capture_output=True, text=True, timeout=220)
+        assert stub.truth_path is not None
+        stub_truth = read_truth(stub.truth_path)
+    print(r.stderr[-3000:])
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "done"
+    assert list(summary["stage_times_s"]) == list(STAGES)
+    assert summary["autopilot"] == url and summary["config"]["autopilot"] == url
+    # the truth source is said, in the summary and on stdout
+    for stage in ("learning", "homing"):
+        assert summary["truth"][stage]["source"] == ESTIMATE
+        assert summary["truth"][stage]["autopilot"] == url
+    assert f"truth: {ESTIMATE}" in r.stdout
+    # no simulator of the mission's own: a follow camera per stage instead
+    for stage in ("learning", "homing"):
+        assert not (out / stage / "sitl.log").exists()
+        assert (out / stage / "camera.log").exists() and (out / stage / "calib.yaml").exists()
+    assert summary["learning"]["views"] >= 20 and summary["learning"]["points"] == 24
+    # the stand-in flew it: armed in GUIDED, out 2 m east of the nest and back
+    flown = [r for r in stub_truth if r.armed]
+    assert flown and {r.mode for r in flown} >= {"GUIDED"}
+    east = max(r.east_m - nest[0] for r in stub_truth)
+    assert 1.9 < east < 2.2
+    steps = [x for x in map(json.loads, (out / "homing" / "homing.jsonl").read_text()
+                            .splitlines()) if x.get("event") == "step" and x.get("command")]
+    assert summary["outcome"]["steps_total"] == len(steps) and 1 <= len(steps) <= 3
+    # the mission's truth (from the link) is where the stand-in says it was, at rest
+    link = read_truth(out / "homing" / "truth.jsonl")
+    last = link[-1]
+    e, n = stub_position_at(stub_truth, last.t_s)
+    assert math.hypot(last.east_m - e, last.north_m - n) < 0.05
+    o = summary["outcome"]
+    assert o["final_distance_m"] == pytest.approx(math.hypot(e - nest[0], n - nest[1]),
+                                                  abs=0.05)
