@@ -199,7 +199,8 @@ class GcsDriver:
             return self.wait_arrived(target, tol_m=0.1, timeout_s=timeout_s)
         if not view.armed:
             self.set_mode(GUIDED_MODE)
-            self._accepted("arming", MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            # ArduPilot refuses arming while a pre-arm check fails (STATUSTEXT "PreArm: ...")
+            self._accepted("arming", MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, timeout_s=30.0)
         self._accepted("takeoff", MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m)
         return _wait(lambda: _reached_altitude(self.view(), altitude_m), timeout_s,
                      f"takeoff to {altitude_m} m not reached within {timeout_s:g} s")
