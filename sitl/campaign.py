@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 from homing.deploy import conventions as cv
 from homing.deploy.formats.truth import read_truth
 from homing.sitl.conditions import load_conditions
-from homing.sitl.gcs_driver import GcsDriver, NedTarget
+from homing.sitl.gcs_driver import GUIDED_MODE, GcsDriver, NedTarget
 from homing.sitl.mission import (
     ALTITUDE_M,
     EDGE_M,
@@ -54,11 +54,13 @@ from homing.sitl.mission import (
     conditions_pair,
     homing_outcome,
     pattern_offsets_ne,
-    start_sitl,
+    start_vehicle,
+    truth_info,
     truth_track,
     visual_homing,
     write_json,
 )
+from homing.sitl.mission_external import listen_address
 from homing.sitl.mission_tools import ToolError, run_tool
 
 PROG: Final = "homing-sitl campaign"
@@ -95,6 +97,7 @@ class CampaignConfig:
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()
     method: str = "view"
+    autopilot: str | None = None     # an external autopilot's udpin: URL: the runs in turn
 
     def __post_init__(self) -> None:
         checks = [
@@ -107,10 +110,15 @@ class CampaignConfig:
             (self.executor in ("local", "ray"), f"--executor {self.executor!r}: local or ray"),
             (self.max_steps >= 1, f"--max-steps {self.max_steps}: must be >= 1"),
             (self.model is None or self.model.is_file(), f"--model {self.model}: no such file"),
+            (self.autopilot is None or (self.jobs == 1 and self.executor == "local"),
+             f"--autopilot with --jobs {self.jobs} --executor {self.executor}: one vehicle "
+             "flies the runs in turn (--jobs 1, local)"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        if self.autopilot is not None:
+            listen_address(self.autopilot)   # a ValueError saying which URLs serve
 
     def mission(self, out: Path) -> MissionConfig:
         """The mission settings a run shares (vehicle, camera, world)."""
@@ -120,7 +128,7 @@ class CampaignConfig:
                              camera_fps=self.camera_fps, quiet=self.quiet,
                              onboard_args=self.onboard_args, method=self.method,
                              learning_conditions=self.learning_conditions,
-                             homing_conditions=self.homing_conditions)
+                             homing_conditions=self.homing_conditions, autopilot=self.autopilot)
 
 
 def starting_points_ne(count: int, radius_m: float) -> NDArray[np.float64]:
@@ -228,8 +236,8 @@ def home_from(spec: RunSpec, model: Path, say: Callable[[str], None]) -> dict[st
 
     world = build_world(cfg.world, cfg.seed)
     nest = (float(world.nest_enu_m[0]), float(world.nest_enu_m[1]))
-    with start_sitl(spec.folder, mission, drift=cfg.drift,
-                    conditions=cfg.homing_conditions) as sitl:
+    with start_vehicle(spec.folder, mission, world, drift=cfg.drift,
+                       conditions=cfg.homing_conditions) as sitl:
         with GcsDriver.connect(sitl.peer_urls[0], 30.0) as gcs:
             gcs.guided_takeoff(ALTITUDE_M)
             start = NedTarget(spec.start_ne_m[0], spec.start_ne_m[1], -ALTITUDE_M, spec.yaw_rad)
@@ -239,6 +247,9 @@ def home_from(spec: RunSpec, model: Path, say: Callable[[str], None]) -> dict[st
             homing = visual_homing(sitl, model, spec.folder / "calib.yaml", spec.folder,
                                    cfg.max_steps, nest, say, cfg.onboard_args, cfg.method,
                                    spec.memory)
+            if cfg.autopilot is not None and homing["onboard_outcome"] == "arrived":
+                take_back_after_arrival(gcs)
+        truth_source = truth_info(sitl)
     truth = read_truth(spec.folder / "truth.jsonl", missing_ok=True)
     track = truth_track(truth, homing["t_start_s"], homing["t_end_s"])
     outcome = homing_outcome(track, nest, homing["step_times_s"], homing["t_start_s"],
@@ -247,11 +258,20 @@ def home_from(spec: RunSpec, model: Path, say: Callable[[str], None]) -> dict[st
         f"final {outcome.final_distance_m:.2f} m")
     at_steps = [track[min(np.searchsorted(track[:, 0], t), len(track) - 1), 1:]
                 for t in [homing["t_start_s"], *homing["step_times_s"]]]
-    return {"outcome": asdict(outcome),
+    return {"outcome": asdict(outcome), "truth": truth_source,
             "onboard": {k: homing[k] for k in ("onboard_outcome", "onboard_reason",
                                                "onboard_steps", "exit_code")},
             "track_enu_m": track[::5, 1:].round(3).tolist() + [track[-1, 1:].round(3).tolist()],
             "at_steps_enu_m": np.round(at_steps, 3).tolist()}
+
+
+def take_back_after_arrival(gcs: GcsDriver) -> None:
+    """homing-onboard ends an arrival in LOITER (deploy/controller.py `_arrive`); the next
+    run on the same external vehicle needs it in GUIDED. Only that LOITER is taken back: a
+    vehicle in any other mode stays the pilot's (the next run then refuses it)."""
+    view = gcs.wait_view(5.0)
+    if view.armed and view.mode == "LOITER":
+        gcs.set_mode(GUIDED_MODE)
 
 
 # --- executors ------------------------------------------------------------------------------
@@ -474,6 +494,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local process pool (default) or Ray (homing[cluster])")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    p.add_argument("--autopilot", default=None, metavar="URL",
+                   help="fly the runs in turn on an autopilot started elsewhere, whose MAVLink "
+                        "arrives at udpin:HOST:PORT (as homing-sitl mission --autopilot; "
+                        "implies --jobs 1)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -484,7 +508,8 @@ def run(args: argparse.Namespace) -> int:
             preset=args.preset, int8=args.int8,
             shared_network=args.shared_network or args.model is not None, model=args.model,
             train_seed=args.train_seed, max_steps=args.max_steps, camera_size=args.camera_size,
-            camera_fps=args.camera_fps, drift=args.drift, jobs=args.jobs,
+            camera_fps=args.camera_fps, drift=args.drift,
+            jobs=1 if args.autopilot else args.jobs, autopilot=args.autopilot,
             executor=args.executor, address=args.address, quiet=args.quiet,
             method=args.method,
             learning_conditions=conditions_pair(args)[0],

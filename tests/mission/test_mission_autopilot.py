@@ -192,3 +192,17 @@ def test_an_airborne_guided_vehicle_is_flown_without_arming_or_takeoff() -> None
     assert commands(master) == [mav2.MAV_CMD_SET_MESSAGE_INTERVAL] * 2
     setpoints = [a for n, a in master.sent if n == "set_position_target_local_ned_send"]
     assert setpoints and setpoints[0][5:8] == (0.0, 0.0, -1.89)   # hold where it is
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"jobs": 2}, "--autopilot with --jobs 2 --executor local: one vehicle"),
+    ({"executor": "ray"}, "--autopilot with --jobs 1 --executor ray: one vehicle"),
+    ({"autopilot": "tcp:127.0.0.1:5760"}, "--autopilot 'tcp:127.0.0.1:5760'"),
+])
+def test_campaign_on_one_external_vehicle_runs_in_turn(options: dict, message: str) -> None:
+    from homing.sitl.campaign import CampaignConfig
+
+    with pytest.raises(ValueError, match=message):
+        CampaignConfig(out=Path("c"), **{"autopilot": "udpin:127.0.0.1:14551", **options})
+    cfg = CampaignConfig(out=Path("c"), autopilot="udpin:127.0.0.1:14551")
+    assert cfg.mission(Path("c/runs/00")).autopilot == "udpin:127.0.0.1:14551"

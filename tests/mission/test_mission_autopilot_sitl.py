@@ -81,3 +81,39 @@ def test_mission_against_an_external_autopilot(tmp_path: Path) -> None:
     o = summary["outcome"]
     assert o["final_distance_m"] == pytest.approx(math.hypot(e - nest[0], n - nest[1]),
                                                   abs=0.05)
+
+
+@pytest.mark.timeout(240)
+def test_campaign_runs_in_turn_on_an_external_autopilot(tmp_path: Path) -> None:
+    """Two runs (3 m north, then 3 m south) on one external vehicle: the second run takes
+    the vehicle back from the first run's arrival (LOITER) and flies it to its start."""
+    nest = build_world("landmarks", seed=1).nest_enu_m
+    out = tmp_path / "c"
+    model = Path(__file__).resolve().parent / "data" / "campaign_model.onnx"
+    with SitlProcess("--drift", "none", world="landmarks", peers=1, camera=False) as stub:
+        url = "udpin:" + stub.mavlink_urls[0].split(":", 1)[1]
+        r = subprocess.run(
+            [sys.executable, "-m", "homing.sitl.cli", "campaign", "--autopilot", url,
+             "--world", "landmarks", "--pattern", "spiral", "--model", str(model),
+             "--camera-size", "240", "--start-radius", "3", "--runs", "2", "--starts", "2",
+             "--max-steps", "40", "--quiet", "--out", str(out)],
+            capture_output=True, text=True, timeout=220)
+        assert stub.truth_path is not None
+        stub_truth = read_truth(stub.truth_path)
+    summary = json.loads((out / "summary.json").read_text())
+    failures = [(x["index"], x.get("reason")) for x in summary["results"]
+                if x["status"] != "done"]
+    assert r.returncode == 0 and not failures, (failures, r.stderr[-3000:])
+    assert summary["config"]["autopilot"] == url and summary["config"]["jobs"] == 1
+    for x in summary["results"]:
+        assert x["truth"]["source"] == ESTIMATE and x["truth"]["autopilot"] == url
+        assert 2.9 < x["outcome"]["start_distance_m"] < 3.1
+    # the stand-in itself was flown to both starting points
+    north = [r.north_m - nest[1] for r in stub_truth]
+    assert max(north) > 2.9 and min(north) < -2.9
+    print([x["onboard"] for x in summary["results"]])
+    if summary["results"][0]["onboard"]["onboard_outcome"] == "arrived":
+        # homing-onboard's LOITER after the first arrival, then GUIDED again for the second
+        modes = [r.mode for r in stub_truth]
+        first_loiter = modes.index("LOITER")
+        assert "GUIDED" in modes[first_loiter:]
