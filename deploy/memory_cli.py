@@ -16,7 +16,7 @@ from pathlib import Path
 from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.deploy.formats.learning_flight import FlightError, read_flight
 from homing.deploy.formats.view_memory import ViewMemoryError, save_view_memory
-from homing.deploy.refine import calibrate
+from homing.deploy.refine import ViewHoming
 from homing.deploy.view_memory import memory_from_flight
 
 DESCRIPTION = ("Keep a learning flight's views as a view memory (memory.npz) for homing by "
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--radius must be > 0 m, got {args.radius}")
     try:
         memory = memory_from_flight(read_flight(args.flight), args.radius)
-        scale = calibrate(memory)
+        scale = ViewHoming.from_memory(memory).calibration   # what homing will use, checked
     except (FlightError, ViewMemoryError) as e:
         raise UsageError(str(e)) from None
     path = save_view_memory(memory, args.out)

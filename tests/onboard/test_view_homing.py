@@ -229,3 +229,18 @@ def test_a_coarse_grid_scales_by_its_difference_profile() -> None:
     assert view.calibration.views == 0
     assert view.calibration.d1 == pytest.approx(float(view.profile.at(np.asarray(1.0))))
     assert view.calibration.d1 > 0
+
+
+def test_memory_command_on_a_coarse_grid_flight(tmp_path: Path, capsys) -> None:
+    """A 1.5 m grid (the soak's small flight) has no view about 1 m out: the memory is still
+    made, scaled by its difference profile."""
+    import json
+
+    from homing.deploy.onboard import main
+    from homing.sitl.learning_flight import fly
+    from homing.sitl.patterns import grid_offsets
+
+    fly(build_world("landmarks", 1), tmp_path / "f", grid_offsets(4.5, 1.5), size_px=160)
+    assert main(["memory", str(tmp_path / "f"), "--out", str(tmp_path / "m.npz")]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["views"] == 9 and out["d1"] > 0
