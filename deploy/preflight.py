@@ -5,6 +5,9 @@ Nothing is sent to the vehicle but the bridge's telemetry requests: no setpoint,
 
     calibration  the calibration file loads
     model        the model loads and its metadata matches the calibration (the field named)
+    parity       the model's parity from fp32 on this CPU, bounded from its reference set
+                 (deploy/parity.py): the export's parity + this CPU's drift within the goal
+    method       --method and --memory as homing takes them (the memory's calibration)
     camera       the source opens and delivers a frame within --check-timeout, of the
                  calibration's size, and the model infers on it
     autopilot    a heartbeat within --check-timeout (also: flavour, mode, armed, position)
@@ -14,6 +17,7 @@ Nothing is sent to the vehicle but the bridge's telemetry requests: no setpoint,
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import time
@@ -26,7 +30,7 @@ from homing.deploy.camera import CameraError
 from homing.deploy.formats.calib import CalibrationError, calibration_hash, load_calibration
 from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.deploy.lens import LensModel
-from homing.deploy.options import link_config
+from homing.deploy.options import NETWORK, homing_method, link_config
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,45 @@ def check_model(path: Path, lens: LensModel | None, threads: int) -> tuple[Check
         return Check("model", False, str(e)), None
     kind = "int8" if engine.int8 else "fp32"
     return Check("model", True, f"{path}: {kind}, matches the calibration"), engine
+
+
+def check_parity(engine: Any) -> Check:
+    """Reruns the model's stored reference panoramas on this CPU (deploy/parity.py)."""
+    from homing.deploy.parity import (
+        ReferenceError,
+        measure_parity,
+        reference_from_metadata,
+        reference_panoramas,
+    )
+
+    if engine is None:
+        return Check("parity", False, "not checked (the model failed)")
+    where = str(engine.model_path)
+    try:
+        doc = reference_from_metadata(engine.metadata, where)
+        export_cpu = json.loads(engine.metadata.get("parity", "{}")).get("cpu")
+        report = measure_parity(doc, engine.outputs(reference_panoramas(tuple(doc["seeds"]))),
+                                where, export_cpu if isinstance(export_cpu, dict) else None)
+    except (ReferenceError, json.JSONDecodeError, AttributeError) as e:
+        return Check("parity", False, str(e))
+    return Check("parity", report.ok, f"{where}: {report.detail()}")
+
+
+def check_method(args: argparse.Namespace, lens: LensModel | None) -> Check:
+    """--method and --memory as homing will take them: the memory loaded, checked against the
+    calibration and scaled."""
+    if lens is None and args.memory is not None:
+        return Check("method", False, f"{args.memory}: not checked against a calibration (the "
+                                      "calibration failed)")
+    try:
+        method = homing_method(args, lens) if lens is not None else None
+    except UsageError as e:
+        return Check("method", False, str(e))
+    if method is None or method.view is None:
+        name = method.name if method is not None else (args.method or NETWORK)
+        return Check("method", True, f"{name}: the network's bearing and arrival test")
+    return Check("method", True, f"view: {args.memory}, {len(method.view.memory)} views, "
+                                 f"matches the calibration")
 
 
 def check_camera(args: argparse.Namespace, lens: LensModel | None, engine: Any,
@@ -158,7 +201,8 @@ def checks(args: argparse.Namespace) -> list[Check]:
     folders = [args.log.parent if str(args.log.parent) else Path(".")]
     if args.save_frames is not None:
         folders.append(args.save_frames)
-    return [calibration, model, check_camera(args, lens, engine, timeout_s),
+    return [calibration, model, check_parity(engine), check_method(args, lens),
+            check_camera(args, lens, engine, timeout_s),
             check_autopilot(args, timeout_s), check_disk(folders, args.min_free_mb)]
 
 

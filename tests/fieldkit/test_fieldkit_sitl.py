@@ -72,10 +72,11 @@ def test_check_all_ok_against_the_sitl(sitl, kit, tmp_path: Path, capsys) -> Non
     out = capsys.readouterr().out.splitlines()
     assert code == 0, out
     names = [line.split()[0] for line in out[:-1]]
-    assert names == ["calibration", "model", "camera", "autopilot", "disk"]
+    assert names == ["calibration", "model", "parity", "method", "camera", "autopilot", "disk"]
     assert all(line.split()[1] == "OK" for line in out[:-1]) and out[-1] == "pre-flight: all OK"
-    assert f"{SIZE} x {SIZE} px frame" in out[2] and "inference confidence" in out[2]
-    assert "ardupilot system 1" in out[3]
+    assert "parity here <=" in out[2] and "network: the network's bearing" in out[3]
+    assert f"{SIZE} x {SIZE} px frame" in out[4] and "inference confidence" in out[4]
+    assert "ardupilot system 1" in out[5]
     assert not (tmp_path / "logs").exists()        # a check writes nothing
 
 
@@ -98,14 +99,17 @@ def test_check_names_each_missing_part(sitl, kit, tmp_path: Path) -> None:
         "camera": (["--camera", dead_camera], "no frame in"),
         "autopilot": (["--mavlink", dead_link], "heartbeat"),
         "disk": (["--min-free-mb", "1e12"], "need 1e+12 MB"),
+        "method": (["--memory", str(tmp_path / "none.npz")], "no such view memory"),
     }
     for part, (override, reason) in cases.items():
         failed = failing(*override)
-        expected = {part, "model"} if part == "calibration" else {part}
+        # a model that could not be checked leaves its parity unchecked too
+        expected = ({part, "model", "parity"} if part == "calibration" else
+                    {part, "parity"} if part == "model" else {part})
         assert set(failed) == expected, (part, failed)
         assert reason in failed[part], (part, failed[part])
     missing_model = failing("--model", str(tmp_path / "none.onnx"))
-    assert set(missing_model) == {"model"} and "none.onnx" in missing_model["model"]
+    assert set(missing_model) == {"model", "parity"} and "none.onnx" in missing_model["model"]
 
 
 class Pilot:
