@@ -1,8 +1,9 @@
 """The homing controller's decisions, as pure functions of telemetry and looks (tested without
 a vehicle): `readiness`, `override_reason`, `telemetry_refusal`, `look_refusal`, `plan_step`,
 `step_origin`, `arrival`, `inbound_target`, and `decide_look`, which strings the look rules
-together. The loop that acts on them is controller.py's `HomingController`; `homing-onboard replay`
-(replay.py) decides with the same `decide_look`.
+together (with a view memory: `decide_look_by_view`, refine.py's homing by view). The loop
+that acts on them is controller.py's `HomingController`; `homing-onboard replay` (replay.py)
+decides with the same `decide_look`.
 """
 
 from __future__ import annotations
