@@ -1,10 +1,11 @@
 """The learning flight's views, kept onboard as RIDF codes (memory.npz), and what a look
-learns from them: which stored view it matches best, and how familiar it is to the nest.
+learns from them: which stored view it matches best, and how far its view is from the nest's.
 
     memory = memory_from_flight(read_flight("flight/"))        # all views, or radius_m
     match = best_match(view_code(panorama), memory)            # perfect memory (Zeil 2003)
-    scale = familiarity_scale(memory)                          # difference per metre
-    metres = scale.distance_m(nest_difference(code, memory))   # the view-based range to nest
+    difference = nest_difference(code, memory)                 # RIDF minimum to the nest view
+
+(refine.py scales the nest difference and localises a look against the views near the nest.)
 
 Memory views are stored at their own gaze; the match turns the look's gaze onto the stored
 one (ridf.best_turn), so no compass is needed to use them.
@@ -81,29 +82,3 @@ def nest_difference(code: NDArray, memory: ViewMemory, nest_ref: References | No
     _, diff = best_turn(ridf(code, memory.codes[memory.nest_index()] if nest_ref is None
                              else nest_ref))
     return float(diff[0])
-
-
-@dataclass(frozen=True)
-class FamiliarityScale:
-    """Nest difference per metre near the nest, fitted on the learning flight's own views
-    (difference = slope * distance, through the origin): the view-based range to the nest."""
-
-    slope_per_m: float
-    fit_radius_m: float
-    views: int
-
-    def distance_m(self, difference: float) -> float:
-        return difference / self.slope_per_m
-
-
-def familiarity_scale(memory: ViewMemory, fit_radius_m: float = 1.5) -> FamiliarityScale:
-    nest = memory.nest_index()
-    d = memory.distances_m
-    use = (d > 1e-6) & (d <= fit_radius_m)
-    use[nest] = False
-    if int(use.sum()) < 2:
-        raise ViewMemoryError(f"view memory: {int(use.sum())} views within {fit_radius_m} m "
-                              f"of the nest; the familiarity scale needs at least 2")
-    _, diffs = best_turn(ridf(memory.codes[nest], memory.codes[use]))
-    slope = float(np.sum(d[use] * diffs) / np.sum(d[use] ** 2))
-    return FamiliarityScale(slope, fit_radius_m, int(use.sum()))

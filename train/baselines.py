@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
 from homing.deploy.formats.view_memory import ViewMemory
-from homing.deploy.ridf import view_code
+from homing.deploy.ridf import References, references, view_code
 from homing.deploy.view_memory import best_match, nest_difference
 from homing.train.evaluate import ErrorStats, EvaluationError
 
@@ -115,12 +115,19 @@ class ViewScores:
     cnn_k_xy: list[FloatArray] = field(default_factory=list)
     samples: list[NDArray[np.uint8]] = field(default_factory=list)  # views kept for timing
     keep_samples: int = 0
+    # the memory's codes prepared once for every view's RIDF (ridf.references)
+    _refs: References = field(init=False, repr=False)
+    _nest_ref: References = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._refs = references(self.memory.codes)
+        self._nest_ref = self._refs.take(np.array([self.memory.nest_index()]))
 
     def add(self, batch: NDArray[np.uint8]) -> None:
         for pano in batch:
             code = view_code(pano)
-            self.pm_rel_rad.append(best_match(code, self.memory).relative_rad)
-            self.nest_diff.append(nest_difference(code, self.memory))
+            self.pm_rel_rad.append(best_match(code, self.memory, self._refs).relative_rad)
+            self.nest_diff.append(nest_difference(code, self.memory, self._nest_ref))
             if len(self.samples) < self.keep_samples:
                 self.samples.append(np.array(pano))
         if self.model is not None and len(batch):
