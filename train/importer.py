@@ -41,6 +41,7 @@ from homing.deploy.formats.learning_flight import (
     finite_number,
 )
 from homing.deploy.formats.progress import Progress
+from homing.deploy.formats.text import read_text
 from homing.deploy.lens import LensModel
 
 REQUIRED: Final = ("file", "north_m", "east_m")
@@ -199,12 +200,7 @@ def import_images(images: Path, positions: Path, lens: LensModel, nest_ned_m: tu
     """The image-folder source: returns the number of frames written."""
     if not images.is_dir():
         raise FlightImportError(f"{images}: no such image folder (--images)")
-    try:
-        text = positions.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FlightImportError(f"{positions}: no such positions file (--positions)") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise FlightImportError(f"{positions}: cannot read ({e})") from None
+    text = read_text(positions, FlightImportError, "no such positions file (--positions)")
     rows = parse_positions(text, str(positions))
     check_files(images, rows, str(positions))
     meta = FlightMeta(lens=lens, nest_ned_m=nest_ned_m,

@@ -6,6 +6,7 @@
     truth             truth.jsonl: the simulator's true pose (homing-sitl run -> mission tools)
     config            the TOML configuration files of the command-line programs
     jsonl             the one JSON-lines reader and appender the JSONL formats share
+    text              the one whole-file text reader (errors name the file)
     cli, progress     the command-line layer of every console script (subcommands, exit
                       codes, usage errors; the progress bar), here so that sitl may use it
 

@@ -25,6 +25,7 @@ from typing import Any, Final
 import yaml
 
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
+from homing.deploy.formats.text import read_text
 from homing.deploy.lens import LensError, LensModel
 
 SCHEMA_VERSION: Final = 1
@@ -124,12 +125,7 @@ def dict_from_lens(lens: LensModel) -> dict[str, Any]:
 
 def load_calibration(path: str | Path) -> LensModel:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: no such calibration file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise CalibrationError(f"{path}: cannot read calibration ({e})") from None
+    text = read_text(path, CalibrationError, "no such calibration file", "cannot read calibration")
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.deploy.formats.calib import CalibrationError, dict_from_lens, lens_from_dict
+from homing.deploy.formats.text import read_text
 from homing.deploy.lens import LensModel
 
 SCHEMA_VERSION: Final = 1
@@ -119,12 +120,7 @@ def _dict_field(doc: dict[str, Any], key: str, where: str) -> dict[str, Any]:
 
 
 def _read_json(path: Path, what: str) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FlightError(f"{path}: missing; {what}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise FlightError(f"{path}: cannot read ({e})") from None
+    text = read_text(path, FlightError, f"missing; {what}")
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
@@ -346,12 +342,7 @@ def read_flight(folder: str | Path) -> Flight:
         raise FlightError(f"{folder}: no such flight folder")
     meta = _read_meta(folder)
     path = folder / POSES_FILE
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FlightError(f"{path}: missing; {folder} is not a learning-flight folder") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise FlightError(f"{path}: cannot read ({e})") from None
+    text = read_text(path, FlightError, f"missing; {folder} is not a learning-flight folder")
     warnings: list[str] = []
     lines = text.split("\n")
     if lines[-1]:  # no newline at the end: the last record was cut off while being written
