@@ -141,6 +141,7 @@ class RefineConfig:
     arrive_m: float = 0.08          # a localised position this close to the nest: home
     max_near_step_m: float = 0.5
     anchor_radius_m: float = 1.5    # the stored views a look is localised against
+    nest_view_m: float = 0.1        # the memory must hold a view this close to the nest
     far_fraction: float = 0.5       # far out, step this fraction of the distance estimate
     max_far_step_m: float = 0.9     # under the bridge's 1 m step limit
 
@@ -178,6 +179,10 @@ class ViewHoming:
     def from_memory(cls, memory: ViewMemory, config: RefineConfig | None = None,
                     adaptive_step: bool = True) -> ViewHoming:
         cfg = config or RefineConfig()
+        if not memory.distances_m[memory.nest_index()] <= cfg.nest_view_m:
+            raise ViewMemoryError(f"view memory: its view nearest the nest is "
+                                  f"{memory.distances_m[memory.nest_index()]:.2f} m from it; "
+                                  f"homing by view needs one within {cfg.nest_view_m} m")
         anchors = np.flatnonzero(memory.distances_m <= cfg.anchor_radius_m)
         if len(anchors) < 3:
             raise ViewMemoryError(f"view memory: {len(anchors)} views within "

@@ -477,7 +477,7 @@ def run_campaign(cfg: CampaignConfig, command: str = PROG) -> tuple[CampaignSumm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_mission_arguments(p)
+    add_mission_arguments(p, method="view")
     p.set_defaults(drift="none")
     p.add_argument("--runs", type=int, default=12, help="visual-homing runs (12)")
     p.add_argument("--starts", type=int, default=12,

@@ -94,7 +94,10 @@ class MissionConfig:
     homing_conditions: str = "clear"
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()     # passed through to homing-onboard
-    method: str = "view"                   # homing-onboard --method (view needs a memory)
+    # homing-onboard --method. A mission's flown learning flight has no view at the nest (the
+    # recording starts once the vehicle moves), which homing by view needs, so a mission homes
+    # by the network unless told otherwise; a campaign's rendered flight has one (view).
+    method: str = "network"
     autopilot: str | None = None           # an external autopilot's udpin: URL (no stub)
     pattern_points: int | None = None      # fly only the pattern's first N points
 
@@ -711,7 +714,7 @@ def _learning_truth(learning_json: Path) -> dict[str, Any]:
 # --- CLI ------------------------------------------------------------------------------------
 
 
-def add_mission_arguments(p: argparse.ArgumentParser) -> None:
+def add_mission_arguments(p: argparse.ArgumentParser, method: str = "network") -> None:
     """Options shared by the mission and the campaign."""
     p.add_argument("--world", choices=KINDS, default="forest", help="world kind (forest)")
     p.add_argument("--seed", type=int, default=1, help="world, vehicle and drift seed (1)")
@@ -732,9 +735,9 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="odometry drift of the homing flight (homing-sitl run --drift; paper)")
     p.add_argument("--train-seed", type=int, default=0, help="homing-train --seed (0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--method", choices=METHODS, default="view",
-                   help="homing-onboard --method: view (default; the learning flight's views "
-                        "kept as a memory), network, or paper")
+    p.add_argument("--method", choices=METHODS, default=method,
+                   help=f"homing-onboard --method ({method}): view (the learning flight's views "
+                        "kept as a memory; needs a view at the nest), network, or paper")
     c = p.add_argument_group("field conditions (docs/world.md)")
     add_conditions_argument(c, help="the conditions of both the learning flight and the "
                             f"homing: {CONDITIONS_HELP}")

@@ -244,3 +244,11 @@ def test_memory_command_on_a_coarse_grid_flight(tmp_path: Path, capsys) -> None:
     assert main(["memory", str(tmp_path / "f"), "--out", str(tmp_path / "m.npz")]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["views"] == 9 and out["d1"] > 0
+
+
+def test_a_memory_without_a_view_at_the_nest_is_refused(memory: ViewMemory) -> None:
+    """A flown learning flight whose recording began once the vehicle moved has no view at the
+    nest: the nest ratio would have nothing to compare with, so homing by view refuses it."""
+    far = ViewMemory(memory.codes[5:], memory.offsets_ne_m[5:], memory.gaze_yaw_rad[5:], "h")
+    with pytest.raises(ViewMemoryError, match="view nearest the nest is 0.3. m from it"):
+        ViewHoming.from_memory(far)
