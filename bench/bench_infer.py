@@ -57,12 +57,12 @@ import torch
 from _timing import figure, interleaved_ms, time_ms
 
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
+from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.engine import InferenceEngine, gaze_views, open_session
 from homing.deploy.pipeline import Pipeline
 from homing.sitl.patterns import grid_offsets
 from homing.sitl.render import CameraPose, Renderer, default_lens
 from homing.sitl.world import build_world
-from homing.train.dataset import PanoramaDataset
 from homing.train.export import export_onnx
 from homing.train.model import FEATURE_SHAPE, INPUT_SHAPE, BearingNet
 from homing.train.onnx_graph import bearing_graph

@@ -26,8 +26,8 @@ import torch
 from _timing import figure
 
 from homing.deploy import conventions as cv
+from homing.deploy.dataset import PanoramaDataset
 from homing.sitl.patterns import grid_offsets
-from homing.train.dataset import PanoramaDataset
 from homing.train.training import (
     PRESETS,
     PatchBank,

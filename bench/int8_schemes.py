@@ -92,7 +92,7 @@ def main(argv: list[str]) -> int:
         sys.path.insert(0, str(Path(__file__).parents[1] / "tests" / "export"))
         from export_synth import TRAIN_SAMPLES, grid_positions, landmark_panorama
 
-        from homing.train.dataset import PanoramaDataset
+        from homing.deploy.dataset import PanoramaDataset
         from homing.train.training import PRESETS, TrainConfig, train
 
         pos = grid_positions()

@@ -223,11 +223,11 @@ def flight_views(cfg: BaselineConfig, other: Any, scores: Any, radius: float) ->
 
 
 def run_baselines(cfg: BaselineConfig) -> dict[str, Any]:
+    from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M
     from homing.deploy.formats.learning_flight import FlightError, read_flight
     from homing.deploy.formats.view_memory import save_view_memory
     from homing.deploy.view_memory import memory_from_flight
     from homing.train.baselines import ViewScores, nest_only
-    from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M
     from homing.train.eval_flight import check_calibration
     from homing.train.evaluate import EvaluationError
 

@@ -127,7 +127,7 @@ def load_run(run_dir: Path) -> tuple[BearingNet, dict[str, Any]]:
 
 def exclude_radius(cfg: EvalConfig, summary: dict[str, Any]) -> float:
     """Views this close to the nest are not scored: as given, else as the run trained."""
-    from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M
+    from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M
 
     if cfg.exclude_radius_m is not None:
         return cfg.exclude_radius_m

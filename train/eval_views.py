@@ -41,7 +41,7 @@ def northward_vehicle_yaw_rad(lens: LensModel) -> float:
 def flight_dataset(flight: Flight, exclude_radius_m: float):
     """The flight's frames unwarped with its own calibration, as `homing-train` does
     (PanoramaDataset.from_flight); the locations within the radius of the nest left out."""
-    from homing.train.dataset import DatasetError, PanoramaDataset
+    from homing.deploy.dataset import DatasetError, PanoramaDataset
 
     try:
         return PanoramaDataset.from_flight(flight, exclude_radius_m=exclude_radius_m)

@@ -36,6 +36,7 @@ import torch
 from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
+from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.engine import (
     PREFIX,
     SCHEMA_VERSION,
@@ -56,7 +57,6 @@ from homing.deploy.parity import (
     reference_document,
     reference_panoramas,
 )
-from homing.train.dataset import PanoramaDataset
 from homing.train.model import BearingNet
 from homing.train.onnx_graph import (
     CONV1_NODE,

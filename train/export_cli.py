@@ -22,13 +22,13 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
+from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, DatasetError
 from homing.deploy.engine import PREFIX, ModelError
 from homing.deploy.formats.calib import CalibrationError, calibration_hash, load_calibration
 from homing.deploy.formats.cli import ExitCode
 from homing.deploy.formats.learning_flight import FlightError
 from homing.deploy.lens import LensModel
 from homing.deploy.unwarp import FrameError
-from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M, DatasetError
 from homing.train.export import (
     DEFAULT_INT8_LAYERS,
     DEFAULT_INT8_SCHEME,

@@ -15,7 +15,7 @@ DESCRIPTION = ("Train the paper's BearingNet on a learning flight folder (meta.j
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M
+    from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M
     from homing.train.training import ENGINES, PRESETS
 
     p.add_argument("flight", type=Path, help="learning flight folder")
@@ -39,10 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from homing.deploy.dataset import DatasetError
     from homing.deploy.formats.calib import CalibrationError
     from homing.deploy.formats.learning_flight import FlightError
     from homing.deploy.unwarp import FrameError
-    from homing.train.dataset import DatasetError
     from homing.train.training import RunError, TrainError, train_run
 
     try:

@@ -37,10 +37,10 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
+from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.formats.calib import calibration_hash, save_calibration
 from homing.deploy.formats.learning_flight import read_flight
 from homing.deploy.formats.progress import Progress
-from homing.train.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.train.model import FEATURE_SHAPE, BearingNet
 
 ENGINES: Final = ("patches", "autograd")

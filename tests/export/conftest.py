@@ -20,7 +20,7 @@ from export_synth import (  # noqa: E402
     raw_frame,
 )
 
-from homing.train.dataset import PanoramaDataset  # noqa: E402
+from homing.deploy.dataset import PanoramaDataset  # noqa: E402
 
 
 @pytest.fixture(scope="session")

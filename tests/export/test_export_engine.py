@@ -14,6 +14,7 @@ import torch
 from export_synth import LENS
 
 from homing.deploy.conventions import angular_error_deg, predicted_angle, roll_gaze, wrap_angle
+from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.engine import (
     ALLOWED_GAZES,
     InferenceEngine,
@@ -25,7 +26,6 @@ from homing.deploy.engine import (
     open_session,
 )
 from homing.deploy.formats.calib import calibration_hash, hashed_fields
-from homing.train.dataset import PanoramaDataset
 from homing.train.export import GOALS, torch_model
 from homing.train.onnx_graph import (
     GAZE_INPUT_NAME,

@@ -13,11 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
+from homing.deploy.dataset import GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.formats.calib import save_calibration
 from homing.deploy.formats.learning_flight import read_flight
 from homing.deploy.lens import LensModel
 from homing.train.cli import train_main
-from homing.train.dataset import GAZES_PER_LOCATION, PanoramaDataset
 from homing.train.importer import (
     SOURCE,
     FlightImportError,

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from homing.deploy import conventions as cv
+from homing.deploy.dataset import DatasetError, PanoramaDataset
 from homing.deploy.formats.learning_flight import FlightMeta, FlightPose, FlightWriter, read_flight
 from homing.sitl.patterns import grid_offsets, spiral_offsets
-from homing.train.dataset import DatasetError, PanoramaDataset
 
 
 def _blank(n: int) -> np.ndarray:

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from homing.deploy import conventions as cv
+from homing.deploy.dataset import PanoramaDataset
 from homing.sitl.patterns import grid_offsets
-from homing.train.dataset import PanoramaDataset
 from homing.train.model import FEATURE_SHAPE, INPUT_SHAPE, BearingNet, parameter_count
 from homing.train.training import (
     PRESETS,
