@@ -12,7 +12,7 @@ Stages (one 1080 x 1080 BGR frame, bench_unwarp's lens, one gaze):
            traffic is the maps, the panorama and the 64-byte source lines the taps touch
   unwarp_bgr_direct  the alternative the issue names: remap the colour frame straight into a
            gray panorama (4 taps x 3 channels + 3 weights per pixel, no gray stage)
-  conv1, conv2, fc1  the deployable graph (train/onnx_graph.bearing_graph) as onnxruntime
+  conv1, conv2, fc1  the deployable graph (deploy/bearing_graph.bearing_graph) as onnxruntime
            runs it: every node's real shapes from one run with all intermediates exposed;
            Gemm/Conv multiply-adds, and bytes read + written per node (activations and
            weights; Reshapes are views and move nothing; nodes that only shape constants are
@@ -42,10 +42,11 @@ from _timing import figure
 from bench_unwarp import LENS
 from onnx import helper
 
+from homing.deploy.bearing_graph import CONV1_NODE, CONV2_NODE, FC1_NODE, INPUT_NAME, bearing_graph
 from homing.deploy.engine import open_session
 from homing.deploy.unwarp import Unwarper
 from homing.train.model import INPUT_SHAPE, BearingNet
-from homing.train.onnx_graph import CONV1_NODE, CONV2_NODE, FC1_NODE, INPUT_NAME, bearing_graph
+from homing.train.onnx_graph import to_onnx
 
 LAYERS: Final = (CONV1_NODE, CONV2_NODE, FC1_NODE)
 CACHE_LINE_B: Final = 64
@@ -199,7 +200,7 @@ def stage_counts() -> dict[str, Count]:
                                              np.uint8)).shape
     stages = {"gray": gray_count(rows, cols),
               "unwarp": remap, "unwarp_bgr_direct": remap_bgr}
-    stages.update(graph_counts(bearing_graph(_random_state())))
+    stages.update(graph_counts(to_onnx(bearing_graph(_random_state()))))
     return stages
 
 

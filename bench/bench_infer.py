@@ -19,7 +19,7 @@ Figures (median and p99 over REPEAT calls, ms):
   infer_int8_ms            the same, int8 model (baseline: torch eager)
   infer_fp32_traced_ms     onnxruntime on torch.onnx.export's graph of the same network, with
                            the engine's session options (baseline: torch eager): the
-                           formulation of train/onnx_graph.py against the traced one
+                           formulation of deploy/bearing_graph.py against the traced one
   onboard_frame_ms         BGR 1080 x 1080 -> gray -> unwarp -> (normalise + infer, in the
                            graph) -> angle and bearing: deploy.pipeline.Pipeline.look
   onboard_frame_gray_ms, onboard_frame_unwarp_ms, onboard_frame_infer_ms: its stages
@@ -56,6 +56,7 @@ import numpy as np
 import torch
 from _timing import figure, interleaved_ms, time_ms
 
+from homing.deploy.bearing_graph import bearing_graph
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
 from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.engine import InferenceEngine, gaze_views, open_session
@@ -65,7 +66,7 @@ from homing.sitl.render import CameraPose, Renderer, default_lens
 from homing.sitl.world import build_world
 from homing.train.export import export_onnx
 from homing.train.model import FEATURE_SHAPE, INPUT_SHAPE, BearingNet
-from homing.train.onnx_graph import bearing_graph
+from homing.train.onnx_graph import to_onnx
 from homing.train.training import PRESETS, TrainConfig, train
 
 REPEAT = 2000
@@ -134,7 +135,7 @@ def _ungated(gated: Path, state: dict[str, np.ndarray]) -> Path:
     """The exported fp32 model's file with the graph before the gate (flat bearing_graph)."""
     import onnx
 
-    flat = bearing_graph(state)
+    flat = to_onnx(bearing_graph(state))
     flat.metadata_props.extend(onnx.load(gated).metadata_props)
     out = gated.with_name("ungated.onnx")
     onnx.save(flat, out)

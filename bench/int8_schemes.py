@@ -19,19 +19,17 @@ import onnxruntime as ort
 from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
 from homing.deploy import conventions as cv
-from homing.deploy.formats.calib import load_calibration
-from homing.train.export import (
+from homing.deploy.bearing_graph import (
     FC1_NODE,
     INPUT_NAME,
     OUTPUT_NAME,
-    Views,
-    _CalibrationReader,
-    load_state,
-    make_views,
-    open_dataset,
+    bearing_graph,
     quantize_weights_only,
 )
-from homing.train.onnx_graph import bearing_graph
+from homing.deploy.formats.calib import load_calibration
+from homing.deploy.model_writer import Views, make_views
+from homing.train.export import _CalibrationReader, load_state, open_dataset
+from homing.train.onnx_graph import to_onnx
 
 
 def _session(model: onnx.ModelProto, fused: bool) -> ort.InferenceSession:
@@ -66,7 +64,7 @@ def _angles(session: ort.InferenceSession, views: Views) -> np.ndarray:
 
 
 def report(state: dict, views: Views) -> None:
-    fp32 = bearing_graph(state)
+    fp32 = to_onnx(bearing_graph(state))
     schemes = {
         "U8S8 static": _static(fp32, views, QuantType.QUInt8, QuantType.QInt8),
         "U8S8 static, reduce_range": _static(fp32, views, QuantType.QUInt8, QuantType.QInt8,
@@ -74,7 +72,7 @@ def report(state: dict, views: Views) -> None:
         "U8U8 static": _static(fp32, views, QuantType.QUInt8, QuantType.QUInt8),
         "S8S8 static, symmetric": _static(fp32, views, QuantType.QInt8, QuantType.QInt8,
                                           symmetric_act=True),
-        "weights only": quantize_weights_only(fp32, ["fc1"]),
+        "weights only": to_onnx(quantize_weights_only(bearing_graph(state), ["fc1"])),
     }
     ref = _angles(_session(fp32, True), views)
     print(f"{len(ref)} views")

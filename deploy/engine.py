@@ -8,16 +8,17 @@ gaze rolls, rotated back and averaged as vectors). Non-finite outputs are refuse
 heading.
 
 Metadata schema version 1 (every value a string; JSON where noted), written by
-homing.train.export:
+homing.deploy.model_writer (for homing-export and homing-onboard learn):
     homing.schema_version   "1"
     homing.model            "BearingNet"
-    homing.graph            graph formulation (see train/onnx_graph.py)
+    homing.graph            graph formulation (see deploy/bearing_graph.py)
     homing.input            JSON: name, shape ["N", 201, 1800], dtype "uint8", normalisation
     homing.output           JSON: name, shape ["N", 2], convention
     homing.calibration_hash deploy.formats.calib.calibration_hash of the training calibration
     homing.calibration      JSON: deploy.formats.calib.hashed_fields of that calibration
     homing.training         JSON: the training run's summary (scalars)
-    homing.exporter         JSON: homing, torch, onnx, onnxruntime versions
+    homing.exporter         JSON: homing, torch, onnx, onnxruntime versions (torch and onnx
+                            null when neither made the file: the onboard learner)
     homing.int8             "true" | "false"
     homing.quantization     JSON: int8 and float layers, calibration samples, method
     homing.parity           JSON: reference, views, deg_mean, deg_max, output_abs_max, cpu
@@ -39,6 +40,8 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
+from homing.deploy.bearing_graph import GAZE_INPUT_NAME as GAZE_SHIFTS_NAME
+from homing.deploy.bearing_graph import GAZE_OUTPUT_NAME, GAZE_PANORAMA_NAME, GAZE_STEP_DEG
 from homing.deploy.conventions import (
     PANO_COLS,
     PANO_ROWS,
@@ -62,17 +65,13 @@ _BLANK_SAMPLE_STRIDE: Final = 97
 _CLIPPED_LOW: Final = 5
 _CLIPPED_HIGH: Final = 250
 _MAX_CLIPPED_FRACTION: Final = 0.9
-# Multi-gaze looks: K rolls evenly spread over 360 deg in steps of GAZE_STEP_DEG, the step in
-# which the graph's rolls share their convolutions (train/onnx_graph.py): K divides 90.
+# Multi-gaze looks: K rolls evenly spread over 360 deg in steps of GAZE_STEP_DEG (20 panorama
+# columns = 5 conv1 columns), the step in which the graph's rolls share their convolutions
+# (deploy/bearing_graph.py): K divides 90.
 FULL_TURN_DEG: Final = 360
-GAZE_STEP_DEG: Final = 4           # 20 panorama columns = 5 conv1 columns
 _GAZE_SHIFT_PER_DEG: Final = 5 / 4  # conv1 columns per degree of roll (5 columns / stride 4)
 ALLOWED_GAZES: Final = tuple(k for k in range(1, FULL_TURN_DEG + 1)
                              if FULL_TURN_DEG % (k * GAZE_STEP_DEG) == 0)
-# The graph's names (train/onnx_graph.py): the multi-gaze path's inputs and output.
-GAZE_PANORAMA_NAME: Final = "gaze_panorama"
-GAZE_SHIFTS_NAME: Final = "gaze_shifts"
-GAZE_OUTPUT_NAME: Final = "gaze_vectors"
 
 
 class ModelError(ValueError):

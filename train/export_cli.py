@@ -1,6 +1,6 @@
 """`homing-export`: the command (a trained BearingNet -> model.onnx; `--inspect`). The export
-itself is homing.train.export's (`export_onnx`), which tests, benchmarks and the mission call as
-a library; this module is only the command line.
+itself is homing.train.export's (`export_onnx`, over deploy's `write_model`), which tests,
+benchmarks and the mission call as a library; this module is only the command line.
 
     homing-export run/ --out model.onnx [--int8 [--int8-scheme weights|static]]
     homing-export --from-state-dict bearing_net.pth --calib calib.yaml --out model.onnx
@@ -28,20 +28,22 @@ from homing.deploy.formats.calib import CalibrationError, calibration_hash, load
 from homing.deploy.formats.cli import ExitCode
 from homing.deploy.formats.learning_flight import FlightError
 from homing.deploy.lens import LensModel
+from homing.deploy.model_writer import (
+    DEFAULT_INT8_LAYERS,
+    INT8_LAYERS,
+    ExportError,
+    summary_line,
+)
 from homing.deploy.unwarp import FrameError
 from homing.train.export import (
-    DEFAULT_INT8_LAYERS,
     DEFAULT_INT8_SCHEME,
-    INT8_LAYERS,
     INT8_SCHEMES,
-    ExportError,
     export_onnx,
     goal_warnings,
     inspect_model,
     load_state,
     open_dataset,
     read_summary,
-    summary_line,
     summary_scalars,
 )
 

@@ -12,10 +12,10 @@ from typing import Final
 import torch
 from torch import nn
 
+from homing.deploy.bearing_graph import FEATURE_SHAPE
 from homing.deploy.conventions import PANO_COLS, PANO_ROWS
 
 INPUT_SHAPE: Final = (1, PANO_ROWS, PANO_COLS)
-FEATURE_SHAPE: Final = (4, 12, 112)
 PARAMETER_COUNT: Final = 11_010
 
 

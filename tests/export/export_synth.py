@@ -1,5 +1,6 @@
 """Synthetic learning-flight data for the export tests (no renderer needed): landmark
-panoramas, the raw donut frames that unwarp to them, and the calibration they use."""
+panoramas, the raw donut frames that unwarp to them, and the calibration they use; random
+BearingNet states."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 import numpy as np
 
 from homing.deploy import conventions as cv
+from homing.deploy.bearing_graph import STATE_SHAPES
 from homing.deploy.lens import LensModel
 
 # The calibration the synthetic flight is "recorded" with (small raw frames, full panoramas).
@@ -55,3 +57,13 @@ def raw_frame(lens: LensModel, panorama: np.ndarray) -> np.ndarray:
 
 def grid_positions() -> np.ndarray:
     return np.array([(n, e) for n in GRID_M for e in GRID_M], dtype=np.float64)
+
+
+def random_state(seed: int) -> dict[str, np.ndarray]:
+    """A BearingNet state of the scale of a trained one (as the authors' bearing_net.pth)."""
+    rng = np.random.default_rng([20, seed])
+    scales = {"conv1.weight": 0.2, "conv1.bias": 0.1, "conv2.weight": 0.14, "conv2.bias": 0.1,
+              "fc1.weight": 0.014, "fc1.bias": 0.01}
+    return {k: (rng.standard_normal(shape) * scales[k]).astype(np.float32)
+            for k, shape in STATE_SHAPES.items()}
+

@@ -13,6 +13,16 @@ import pytest
 import torch
 from export_synth import LENS
 
+from homing.deploy.bearing_graph import (
+    GAZE_INPUT_NAME,
+    GAZE_OUTPUT_NAME,
+    GAZE_PANORAMA_NAME,
+    INPUT_NAME,
+    OUTPUT_NAME,
+    GraphError,
+    bearing_graph,
+    gate_gaze_path,
+)
 from homing.deploy.conventions import angular_error_deg, predicted_angle, roll_gaze, wrap_angle
 from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.engine import (
@@ -26,17 +36,9 @@ from homing.deploy.engine import (
     open_session,
 )
 from homing.deploy.formats.calib import calibration_hash, hashed_fields
+from homing.deploy.formats.onnx_proto import encode
 from homing.train.export import GOALS, torch_model
-from homing.train.onnx_graph import (
-    GAZE_INPUT_NAME,
-    GAZE_OUTPUT_NAME,
-    GAZE_PANORAMA_NAME,
-    INPUT_NAME,
-    OUTPUT_NAME,
-    GraphError,
-    bearing_graph,
-    gate_gaze_path,
-)
+from homing.train.onnx_graph import to_onnx
 
 
 def _torch_out(state: dict, views: np.ndarray) -> np.ndarray:
@@ -53,7 +55,7 @@ def test_fp32_graph_equals_torch_within_1e5(dataset, trained_state) -> None:
     rng = np.random.default_rng(0)
     extremes = np.stack([np.zeros_like(views[0]), np.full_like(views[0], 255),
                          rng.integers(0, 256, views[0].shape, dtype=np.uint8)])
-    session = open_session(bearing_graph(trained_state).SerializeToString())
+    session = open_session(encode(bearing_graph(trained_state)))
     for batch in (views, extremes):
         ours = session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]
         assert ours.shape == (len(batch), 2)
@@ -71,7 +73,7 @@ def test_the_gated_gaze_path_changes_no_output(dataset, trained_state) -> None:
               and n.name != "fc1_gazes"]
     assert [n.name for n in gated.graph.node] == [*single, "g_gate_views", "g_gate_any",
                                                   "g_gate"]
-    flat_s, gated_s = (open_session(m.SerializeToString()) for m in (flat, gated))
+    flat_s, gated_s = (open_session(encode(m)) for m in (flat, gated))
     views = _views(dataset)[:3]
     no_views = np.empty((0, *views.shape[1:]), np.uint8)
     shifts = np.arange(0, 450, 50, dtype=np.int64)
@@ -87,8 +89,10 @@ def test_the_gated_gaze_path_changes_no_output(dataset, trained_state) -> None:
 
 
 def test_graph_is_valid_onnx_of_opset_18_with_uint8_input(trained_state) -> None:
-    model = bearing_graph(trained_state)
-    onnx.checker.check_model(model, full_check=True)
+    flat = bearing_graph(trained_state)
+    for model in (flat, gate_gaze_path(flat)):
+        onnx.checker.check_model(onnx.load_from_string(encode(model)), full_check=True)
+    model = to_onnx(flat)
     assert model.opset_import[0].version >= 18
     assert model.graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.UINT8
 
@@ -179,7 +183,7 @@ def test_files_that_are_not_our_models_are_refused(tmp_path: Path, exported, tra
     (tmp_path / "text.onnx").write_text("not a model\n")
     with pytest.raises(ModelError, match="text.onnx: not a loadable ONNX model"):
         InferenceEngine(tmp_path / "text.onnx")
-    onnx.save(bearing_graph(trained_state), tmp_path / "bare.onnx")
+    (tmp_path / "bare.onnx").write_bytes(encode(bearing_graph(trained_state)))
     with pytest.raises(ModelError, match="not one written by homing-export"):
         InferenceEngine(tmp_path / "bare.onnx")
 

@@ -9,8 +9,10 @@ from dataclasses import replace
 import numpy as np
 import onnx
 import pytest
+from export_synth import random_state
 from onnx import helper, numpy_helper
 
+from homing.deploy.bearing_graph import bearing_graph, gate_gaze_path, quantize_weights_only
 from homing.deploy.formats import onnx_proto as proto
 from homing.deploy.formats.onnx_proto import ProtoError, decode, encode
 
@@ -122,6 +124,19 @@ def test_a_model_with_opsets_and_metadata_is_onnx_helpers_bytes() -> None:
         theirs.metadata_props.add(key=entry.key, value=entry.value)
     assert encode(ours) == theirs.SerializeToString()
     assert decode(proto.ModelProto, encode(ours)) == ours
+
+
+def test_bearing_graphs_are_canonical_protobuf_and_read_back() -> None:
+    # protobuf parses and writes again the same bytes (its serializer's field order), and
+    # onnx.checker accepts each form that homing writes
+    flat = bearing_graph(random_state(3))
+    for model in (flat, gate_gaze_path(flat), quantize_weights_only(flat, ["fc1"]),
+                  gate_gaze_path(quantize_weights_only(flat, ["conv1", "conv2", "fc1"]))):
+        data = encode(model)
+        parsed = onnx.load_from_string(data)
+        assert parsed.SerializeToString() == data
+        onnx.checker.check_model(parsed, full_check=True)
+        assert decode(proto.ModelProto, data) == model
 
 
 def test_fields_outside_the_subset_are_refused_by_number() -> None:

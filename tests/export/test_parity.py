@@ -14,7 +14,9 @@ import pytest
 from export_synth import LENS
 from onnx import numpy_helper
 
+from homing.deploy.bearing_graph import INPUT_NAME, OUTPUT_NAME, bearing_graph
 from homing.deploy.engine import InferenceEngine, open_session
+from homing.deploy.formats.onnx_proto import encode
 from homing.deploy.parity import (
     REFERENCE_SEEDS,
     ReferenceError,
@@ -24,7 +26,6 @@ from homing.deploy.parity import (
     reference_panorama,
     reference_panoramas,
 )
-from homing.train.onnx_graph import INPUT_NAME, OUTPUT_NAME, bearing_graph
 
 # sha256 of reference_panorama(0)'s bytes: generated with integers only, so this holds on
 # every platform; it changes only if the generator (GENERATOR) changes, which must then bump
@@ -56,8 +57,7 @@ def test_int8_model_runs_as_float_arithmetic_on_its_int8_weights(exported, datas
     # integer kernels would do: parity is a property of the file, not of the machine.
     path = exported["int8"]["path"]
     engine = InferenceEngine(path, LENS)
-    ref = open_session(bearing_graph(_dequantized_state(path, trained_state))
-                       .SerializeToString())
+    ref = open_session(encode(bearing_graph(_dequantized_state(path, trained_state))))
     views = np.stack([dataset.view(i) for i in range(0, len(dataset), 97)])
     ours = engine.outputs(views)
     assert np.abs(ours - ref.run([OUTPUT_NAME], {INPUT_NAME: views})[0]).max() <= 1e-5
