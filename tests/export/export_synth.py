@@ -1,6 +1,6 @@
 """Synthetic learning-flight data for the export tests (no renderer needed): landmark
 panoramas, the raw donut frames that unwarp to them, and the calibration they use; random
-BearingNet states."""
+BearingNet states and a plain numpy forward of them (torch-free)."""
 
 from __future__ import annotations
 
@@ -67,3 +67,30 @@ def random_state(seed: int) -> dict[str, np.ndarray]:
     return {k: (rng.standard_normal(shape) * scales[k]).astype(np.float32)
             for k, shape in STATE_SHAPES.items()}
 
+
+def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Valid 5 x 5 convolution, stride 4: x (n, cin, h, w), w (cout, cin, 5, 5)."""
+    n, cin, h, wd = x.shape
+    ho, wo = (h - 5) // 4 + 1, (wd - 5) // 4 + 1
+    out = np.broadcast_to(b[None, :, None, None], (n, len(b), ho, wo)).copy()
+    for ci in range(cin):
+        for di in range(5):
+            for dj in range(5):
+                patch = x[:, ci, di:di + 4 * (ho - 1) + 1:4, dj:dj + 4 * (wo - 1) + 1:4]
+                out += w[None, :, ci, di, dj, None, None] * patch[:, None]
+    return out
+
+
+def numpy_forward(state: dict[str, np.ndarray]):
+    """A slow, plain numpy BearingNet in float64: the reference forward of the tests that run
+    without torch (uint8 panoramas (n, 201, 1800) -> float32 (n, 2))."""
+    s = {k: np.asarray(v, np.float64) for k, v in state.items()}
+
+    def forward(panoramas: np.ndarray) -> np.ndarray:
+        x = panoramas.astype(np.float64)[:, None] / 255.0
+        a1 = np.tanh(_conv(x, s["conv1.weight"], s["conv1.bias"]))
+        a2 = np.tanh(_conv(a1, s["conv2.weight"], s["conv2.bias"]))
+        out = np.tanh(a2.reshape(len(x), -1) @ s["fc1.weight"].T + s["fc1.bias"])
+        return out.astype(np.float32)
+
+    return forward
