@@ -1,5 +1,6 @@
 """Synthetic learning-flight data for the export tests (no renderer needed): landmark
-panoramas, the raw donut frames that unwarp to them, and the calibration they use."""
+panoramas, the raw donut frames that unwarp to them, and the calibration they use; random
+BearingNet states and a plain numpy forward of them (torch-free)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 import numpy as np
 
 from homing.deploy import conventions as cv
+from homing.deploy.bearing_graph import STATE_SHAPES
 from homing.deploy.lens import LensModel
 
 # The calibration the synthetic flight is "recorded" with (small raw frames, full panoramas).
@@ -55,3 +57,40 @@ def raw_frame(lens: LensModel, panorama: np.ndarray) -> np.ndarray:
 
 def grid_positions() -> np.ndarray:
     return np.array([(n, e) for n in GRID_M for e in GRID_M], dtype=np.float64)
+
+
+def random_state(seed: int) -> dict[str, np.ndarray]:
+    """A BearingNet state of the scale of a trained one (as the authors' bearing_net.pth)."""
+    rng = np.random.default_rng([20, seed])
+    scales = {"conv1.weight": 0.2, "conv1.bias": 0.1, "conv2.weight": 0.14, "conv2.bias": 0.1,
+              "fc1.weight": 0.014, "fc1.bias": 0.01}
+    return {k: (rng.standard_normal(shape) * scales[k]).astype(np.float32)
+            for k, shape in STATE_SHAPES.items()}
+
+
+def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Valid 5 x 5 convolution, stride 4: x (n, cin, h, w), w (cout, cin, 5, 5)."""
+    n, cin, h, wd = x.shape
+    ho, wo = (h - 5) // 4 + 1, (wd - 5) // 4 + 1
+    out = np.broadcast_to(b[None, :, None, None], (n, len(b), ho, wo)).copy()
+    for ci in range(cin):
+        for di in range(5):
+            for dj in range(5):
+                patch = x[:, ci, di:di + 4 * (ho - 1) + 1:4, dj:dj + 4 * (wo - 1) + 1:4]
+                out += w[None, :, ci, di, dj, None, None] * patch[:, None]
+    return out
+
+
+def numpy_forward(state: dict[str, np.ndarray]):
+    """A slow, plain numpy BearingNet in float64: the reference forward of the tests that run
+    without torch (uint8 panoramas (n, 201, 1800) -> float32 (n, 2))."""
+    s = {k: np.asarray(v, np.float64) for k, v in state.items()}
+
+    def forward(panoramas: np.ndarray) -> np.ndarray:
+        x = panoramas.astype(np.float64)[:, None] / 255.0
+        a1 = np.tanh(_conv(x, s["conv1.weight"], s["conv1.bias"]))
+        a2 = np.tanh(_conv(a1, s["conv2.weight"], s["conv2.bias"]))
+        out = np.tanh(a2.reshape(len(x), -1) @ s["fc1.weight"].T + s["fc1.bias"])
+        return out.astype(np.float32)
+
+    return forward
