@@ -1,4 +1,5 @@
-"""Fixtures of the train tests: a tiny lens and random raw frames for it."""
+"""Fixtures of the train tests: a tiny lens and random raw frames for it, a small dataset of
+random panoramas."""
 
 from __future__ import annotations
 
@@ -7,7 +8,26 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from homing.deploy import conventions as cv
+from homing.deploy.dataset import PanoramaDataset
 from homing.deploy.lens import LensModel
+from homing.sitl.patterns import grid_offsets
+
+
+def random_flight_dataset() -> PanoramaDataset:
+    """4 locations of random pixels (none at the nest), random yaws, a mounting offset and label
+    noise: what the training engines are compared on (the cost and the maths do not depend on
+    what the pixels show)."""
+    rng = np.random.default_rng(0)
+    offsets = grid_offsets(2.0, 1.0) + [0.5, 0.25]
+    panos = rng.integers(0, 256, (len(offsets), cv.PANO_ROWS, cv.PANO_COLS), dtype=np.uint8)
+    return PanoramaDataset(panos, offsets, rng.uniform(-3, 3, len(offsets)), (0.0, 0.0),
+                           mount_offset_rad=0.3, label_noise_deg=5.0, seed=2)
+
+
+@pytest.fixture(scope="module")
+def random_dataset() -> PanoramaDataset:
+    return random_flight_dataset()
 
 
 @pytest.fixture(scope="session")

@@ -24,15 +24,6 @@ from homing.train.training import (
 )
 
 
-@pytest.fixture(scope="module")
-def random_dataset() -> PanoramaDataset:
-    rng = np.random.default_rng(0)
-    offsets = grid_offsets(2.0, 1.0) + [0.5, 0.25]  # 4 locations, none at the nest
-    panos = rng.integers(0, 256, (len(offsets), cv.PANO_ROWS, cv.PANO_COLS), dtype=np.uint8)
-    return PanoramaDataset(panos, offsets, rng.uniform(-3, 3, len(offsets)), (0.0, 0.0),
-                           mount_offset_rad=0.3, label_noise_deg=5.0, seed=2)
-
-
 def test_the_paper_network_has_11010_parameters_and_a_4x12x112_map() -> None:
     net = BearingNet()
     assert parameter_count(net) == 11_010
