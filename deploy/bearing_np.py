@@ -1,24 +1,24 @@
 """BearingNet training in numpy: the forward, analytic backward and Adam of train/training.py's
 `patches` engine, with no torch, so that `homing-onboard learn` can train on the vehicle.
 
-The maths is that engine's, step for step (a test in tests/train checks the weights after N steps
-against it): conv1's patches of a gaze roll are one strided view of a per-location column-phase
-layout of the uint8 panoramas (`PatchBank`, as training.PatchBank), copied to float32 once per
-sample; conv2's patches and their col2im are strided views of conv1's output; the 1/255 input
-scaling is applied to conv1's 50 weights instead of 561k pixels; Adam is torch.optim.Adam's
-update, in float32, in the same order of operations.
+The maths is that engine's, step for step (tests/train/test_bearing_np.py checks the weights
+after N steps against it): conv1's patches of a gaze roll are one strided view of a per-location
+column-phase layout of the uint8 panoramas (`PatchBank`, training.PatchBank's layout), copied
+to float32 once per sample; conv2's patches and their col2im are strided views of conv1's
+output; the 1/255 input scaling is applied to conv1's 50 weights instead of 561k pixels; Adam is
+torch's fused CPU Adam (what training.py uses), fused multiply-adds included.
 
-Why it is shaped this way (one core, bs 1, ~0.1 ms of numpy-call overhead per step):
+Why it is shaped this way (one core, batch 1: a step is ~75 numpy calls on small arrays):
 - a batch is run one sample at a time and its gradients summed (the MSE is a sum over samples),
-  so the engine's buffers (~4 MB) do not grow with the batch;
+  so the engine's buffers (3.8 MB) do not grow with the batch;
 - each patch matrix has a constant row of ones, so one product gives a layer's pre-activations
   with the bias added, and one gives the weight and bias gradients together;
 - conv1's products are two matrix-vector products (one per output channel): OpenBLAS's sgemm
   with two rows packs the whole 2.3 MB patch matrix first and takes 1.6-2x as long;
 - tanh is 1 - 2 / (exp(2z) + 1) in float64 with cv2.exp, rounded once to float32: numpy's
-  float32 tanh is scalar code here (5 ns an element, 0.25 ms a step for conv1 alone);
+  float32 tanh is scalar code (5 ns an element here, 0.2 ms a step for conv1 alone);
 - Adam runs on one flat buffer when the State's arrays are views of one (as `init_state` and
-  `check_state` make them), else tensor by tensor.
+  `check_state` make them), else tensor by tensor (same results, 2x the time).
 `forward_panoramas` is a plainer, independent forward over whole views (sliding windows,
 einsum), the reference the engine and an ONNX export are checked against.
 """
@@ -275,7 +275,7 @@ class Engine:
 
     def _forward(self, location: int, roll: int) -> NDArray[np.float32]:
         p, a1, a2, y = self._p, self._a1, self._a2, self._y
-        np.copyto(self._p_taps, self.bank.patches(location, roll), casting="unsafe")
+        np.copyto(self._p_taps, self.bank.patches(location, roll))  # uint8 -> float32
         np.dot(self._w1[0], p, out=a1[0])
         np.dot(self._w1[1], p, out=a1[1])
         self._tanh1(a1, a1)
@@ -481,10 +481,13 @@ def forward_panoramas(state: Mapping[str, NDArray], panoramas: NDArray[np.uint8]
     if views.ndim != 3 or views.shape[1:] != (cv.PANO_ROWS, cv.PANO_COLS):
         raise ValueError(f"forward_panoramas: views must be (n, {cv.PANO_ROWS}, "
                          f"{cv.PANO_COLS}), got {views.shape}")
-    w = {k: np.asarray(state[k], dtype) for k in STATE_SHAPES}
+    w = {k: np.empty(shape, dtype) for k, shape in STATE_SHAPES.items()}
+    for k, shape in STATE_SHAPES.items():
+        _copy_checked(state, k, shape, w[k], "forward_panoramas")
     out = np.empty((len(views), 2), dtype)
+    scale = np.asarray(255.0, dtype)
     for i, view in enumerate(views):
-        x = (view.astype(dtype) / dtype(255.0))[None]
+        x = (view.astype(dtype) / scale)[None]
         a1 = np.tanh(_conv(x, w["conv1.weight"], w["conv1.bias"]))
         a2 = np.tanh(_conv(a1, w["conv2.weight"], w["conv2.bias"]))
         out[i] = np.tanh(w["fc1.weight"] @ a2.reshape(-1) + w["fc1.bias"])

@@ -130,6 +130,8 @@ def test_check_state_copies_and_names_the_source_and_key() -> None:
     np.testing.assert_array_equal(checked["fc1.weight"], raw["fc1.weight"].astype(np.float32))
     checked["fc1.bias"][0] = 5.0
     assert raw["fc1.bias"][0] != 5.0  # a copy
+    assert bn._flat_base(checked) is not None  # one buffer: Adam's fast path
+    assert bn._flat_base(raw) is None
     cases = [
         ({k: v for k, v in raw.items() if k != "conv2.bias"},
          "run/model.npz: conv2.bias is missing"),
@@ -143,6 +145,9 @@ def test_check_state_copies_and_names_the_source_and_key() -> None:
     for state, message in cases:
         with pytest.raises(bn.StateError, match=message):
             bn.check_state(state, "run/model.npz")
+    with pytest.raises(bn.StateError, match="forward_panoramas: fc1.weight is missing"):
+        bn.forward_panoramas({k: v for k, v in raw.items() if k != "fc1.weight"},
+                             np.zeros((1, 201, 1800), np.uint8))
 
 
 def test_engine_and_adam_refuse_what_they_cannot_work_on(bank) -> None:
