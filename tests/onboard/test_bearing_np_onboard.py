@@ -226,3 +226,18 @@ def test_adam_lr_can_be_changed_between_steps() -> None:
         moves.append(float(np.abs(state["fc1.weight"] - before).max()))
     assert moves[0] == pytest.approx(1e-3, rel=1e-4)  # Adam's first step: lr * sign(g)
     assert moves[1] == pytest.approx(5e-4, rel=1e-4)
+
+
+def test_adam_on_separate_arrays_updates_as_on_one_buffer() -> None:
+    flat = bn.init_state(3)
+    loose = {k: v.copy() for k, v in flat.items()}  # not views of one buffer: tensor by tensor
+    adams = bn.Adam(flat, 1e-3), bn.Adam(loose, 1e-3)
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        grads = {k: rng.standard_normal(s).astype(np.float32)
+                 for k, s in bn.STATE_SHAPES.items()}
+        for adam in adams:
+            adam.step(grads)
+    for name in bn.STATE_SHAPES:
+        np.testing.assert_array_equal(flat[name], loose[name], err_msg=name)
+        assert not np.array_equal(flat[name], bn.init_state(3)[name])
