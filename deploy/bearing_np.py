@@ -145,8 +145,8 @@ def _require_state(state: Mapping[str, NDArray], who: str) -> None:
         arr = state.get(name)
         if not (isinstance(arr, np.ndarray) and arr.shape == shape and arr.dtype == _F32
                 and arr.flags.c_contiguous and arr.flags.writeable):
-            got = "missing" if arr is None else f"{getattr(arr, 'dtype', type(arr))} " \
-                                                f"{getattr(arr, 'shape', '')}"
+            got = ("missing" if arr is None
+                   else f"{getattr(arr, 'dtype', type(arr).__name__)} {getattr(arr, 'shape', '')}")
             raise StateError(f"{who}: {name} must be a writeable C-contiguous float32 array "
                              f"{shape} (use init_state or check_state), got {got}")
 
