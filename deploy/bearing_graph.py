@@ -90,7 +90,8 @@ def check_state(state: Mapping[str, NDArray]) -> dict[str, NDArray[np.float32]]:
     out = {}
     for key, shape in STATE_SHAPES.items():
         try:
-            value = np.asarray(state[key], dtype=np.float32)
+            with np.errstate(over="ignore"):  # out of float32's range: inf, refused below
+                value = np.asarray(state[key], dtype=np.float32)
         except (TypeError, ValueError):
             raise GraphError(f"{key} is not an array of numbers "
                              f"({type(state[key]).__name__})") from None

@@ -41,6 +41,15 @@ from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, 
 from homing.deploy.formats.calib import calibration_hash, save_calibration
 from homing.deploy.formats.learning_flight import read_flight
 from homing.deploy.formats.progress import Progress
+from homing.deploy.formats.text import write_atomically
+from homing.deploy.learning import (
+    PRESETS,
+    Preset,
+    epoch_order,
+    loss_csv,
+    step_count,
+    total_samples,
+)
 from homing.train.model import FEATURE_SHAPE, BearingNet
 
 ENGINES: Final = ("patches", "autograd")
@@ -53,26 +62,6 @@ _N1 = _H1 * _W1
 _PHASES = 8  # column phases m = p + j, p = shift mod 4 in 0..3, tap j in 0..4
 _PHASE_COLS = 899  # c' with 4 c' + 7 < 3600 (the panorama twice, so rolls need no wrap)
 _INPUT_SCALE = 1.0 / 255.0  # uint8 pixels -> [0, 1], as the authors' inputs.float() / 255
-
-
-@dataclass(frozen=True)
-class Preset:
-    name: str
-    batch_size: int
-    lr: float
-    epochs: float  # passes over the samples; a fraction stops part-way through the last
-    plateau_factor: float = 0.98
-    plateau_patience: int = 10
-
-
-PRESETS: Final = {
-    # The authors' recipe.
-    "paper": Preset("paper", batch_size=1, lr=9e-4, epochs=1),
-    # Batched, with a larger step: the paper preset's training error from half the samples
-    # (docs/train.md has the measurements). Batching alone buys little on a CPU here: the
-    # per-sample patch copy and products dominate, so the time per sample stays about the same.
-    "fast": Preset("fast", batch_size=8, lr=3e-3, epochs=0.5),
-}
 
 
 class TrainError(ValueError):
@@ -230,8 +219,7 @@ class TrainConfig:
         return self.preset.epochs if self.epochs is None else self.epochs
 
     def total_samples(self, per_epoch: int) -> int:
-        total = round(per_epoch * self.num_epochs)
-        return total if self.max_samples is None else min(total, self.max_samples)
+        return total_samples(per_epoch, self.num_epochs, self.max_samples)
 
 
 @dataclass
@@ -301,8 +289,7 @@ def _train(dataset: PanoramaDataset, config: TrainConfig,
     batch = config.preset.batch_size
     per_epoch = len(dataset)
     total = config.total_samples(per_epoch)
-    steps = sum(math.ceil(min(per_epoch, total - e * per_epoch) / batch)
-                for e in range(math.ceil(total / per_epoch)))
+    steps = step_count(per_epoch, total, batch)
     losses = torch.empty(steps)
     lrs = np.empty(steps)
     engine = (PatchEngine(model, PatchBank(dataset.panoramas), batch)
@@ -313,7 +300,7 @@ def _train(dataset: PanoramaDataset, config: TrainConfig,
     epoch = 0
     while seen < total:
         # A different shuffle per epoch, all fixed by the seed.
-        order = dataset.shuffled_order(config.seed + epoch)[: total - seen]
+        order = epoch_order(dataset, config.seed, epoch)[: total - seen]
         first_step = step
         locations, rolls = dataset.location_and_roll(order)
         for start in range(0, len(order), batch):
@@ -372,23 +359,9 @@ class RunError(ValueError):
     """The run folder cannot be written (exists, not a folder)."""
 
 
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    tmp.replace(path)
-
-
-def write_loss_log(path: Path, result: TrainResult, batch_size: int, every_samples: int = 100
-                   ) -> None:
-    """loss.csv: one row per `every_samples` samples: the mean step loss over the window."""
-    per_row = max(1, every_samples // batch_size)
-    losses, lrs = result.step_losses, result.step_lrs
-    lines = ["step,samples,loss,lr"]
-    for start in range(0, len(losses), per_row):
-        end = min(start + per_row, len(losses))
-        lines.append(f"{end},{min(end * batch_size, result.samples_seen)},"
-                     f"{float(losses[start:end].mean()):.6g},{lrs[end - 1]:.6g}")
-    _write_atomically(path, lambda p: p.write_text("\n".join(lines) + "\n", encoding="utf-8"))
+def write_loss_log(path: Path, result: TrainResult, batch_size: int) -> None:
+    text = loss_csv(result.step_losses, result.step_lrs, result.samples_seen, batch_size)
+    write_atomically(path, lambda p: p.write_text(text, encoding="utf-8"))
 
 
 def north_rolls(dataset: PanoramaDataset) -> NDArray[np.int64]:
@@ -427,8 +400,8 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
     errors = angular_errors_deg(outputs, dataset)
     north = np.arange(dataset.num_locations) * GAZES_PER_LOCATION + north_rolls(dataset)
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomically(out / "model.pt", lambda p: torch.save(result.model.state_dict(), p))
-    _write_atomically(out / "calib.yaml", lambda p: save_calibration(flight.meta.lens, p))
+    write_atomically(out / "model.pt", lambda p: torch.save(result.model.state_dict(), p))
+    write_atomically(out / "calib.yaml", lambda p: save_calibration(flight.meta.lens, p))
     write_loss_log(out / "loss.csv", result, config.preset.batch_size)
     tail = result.step_losses[-max(1, len(result.step_losses) // 100):]
     summary: dict[str, Any] = {
@@ -460,6 +433,6 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
         "calibration_hash": calibration_hash(flight.meta.lens),
         "torch": torch.__version__,
     }
-    _write_atomically(out / "summary.json", lambda p: p.write_text(
+    write_atomically(out / "summary.json", lambda p: p.write_text(
         json.dumps(summary, indent=1) + "\n", encoding="utf-8"))
     return summary
