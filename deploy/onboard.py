@@ -6,6 +6,7 @@
     homing-onboard record --mavlink ... --camera SRC --calib calib.yaml --out flight/
     homing-onboard replay --log homing.jsonl [--frames DIR] [--model other.onnx] [--calib ..]
     homing-onboard memory flight/ --out memory.npz
+    homing-onboard learn flight/ --out model.onnx [--int8] [--mavlink URL]
     homing-onboard install-service [--user] [--config onboard.toml]
 
 Exit codes: 0 arrived, interrupted (SIGINT/SIGTERM) or the pilot took over; 1 unexpected error
@@ -31,6 +32,8 @@ TABLE = CommandTable(
                           config=True),
         "memory": Command("homing.deploy.memory_cli",
                           "keep a learning flight's views for homing by view (memory.npz)"),
+        "learn": Command("homing.deploy.learn_cli",
+                         "train, quantize and export the network here, without torch"),
         "install-service": Command("homing.deploy.service",
                                    "write a systemd unit running homing-onboard --config FILE"),
     },

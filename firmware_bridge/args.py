@@ -24,9 +24,11 @@ from homing.firmware_bridge.types import (
 )
 
 
-def add_link_arguments(parser: argparse.ArgumentParser, default_url: str | None = None) -> None:
+def add_link_arguments(parser: argparse.ArgumentParser, default_url: str | None = None,
+                       required: bool = True) -> None:
+    """The link options; `required=False` leaves --mavlink out unless given (None)."""
     g = parser.add_argument_group("MAVLink link")
-    g.add_argument("--mavlink", default=default_url, required=default_url is None,
+    g.add_argument("--mavlink", default=default_url, required=required and default_url is None,
                    metavar="URL", help="pymavlink connection string: udpin:HOST:PORT, "
                    "udpout:HOST:PORT, tcp:HOST:PORT, or a serial device /dev/ttyAMA0,921600")
     g.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
