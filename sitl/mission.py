@@ -84,6 +84,7 @@ class MissionConfig:
     preset: str = "paper"
     int8: bool = True
     train_seed: int = 0
+    learn_onboard: bool = False            # train with homing-onboard learn (no torch)
     max_steps: int = 100
     camera_size: int = 480
     camera_fps: float = 15.0
@@ -440,17 +441,26 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
 
 def stage_train(cfg: MissionConfig, flight: Path, say: Progress) -> Path:
     folder = cfg.out / "train"
-    run_dir = folder / "run"
     model = folder / ("model-int8.onnx" if cfg.int8 else "model.onnx")
     if model.exists():
         say(f"reusing {model} (delete it to train again)")
         return model
+    int8 = ["--int8"] if cfg.int8 else []
+    if cfg.learn_onboard:
+        # What the companion does with no laptop: train, quantize and export, torch-free.
+        say(f"homing-onboard learn --preset {cfg.preset}{' --int8' if cfg.int8 else ''} "
+            f"(log: {folder / 'learn.log'})")
+        run_tool("homing-onboard", ["learn", flight, "--out", model, "--preset", cfg.preset,
+                                    "--seed", cfg.train_seed, "--force", *int8],
+                 folder / "learn.log", timeout_s=4 * 3600, echo=not cfg.quiet)
+        return model
+    run_dir = folder / "run"
     say(f"homing-train --preset {cfg.preset} (log: {folder / 'train.log'})")
     run_tool("homing-train", [flight, "--out", run_dir, "--preset", cfg.preset,
                               "--seed", cfg.train_seed, "--force"],
              folder / "train.log", timeout_s=4 * 3600, echo=not cfg.quiet)
     say(f"homing-export{' --int8' if cfg.int8 else ''}")
-    run_tool("homing-export", [run_dir, "--out", model, *(["--int8"] if cfg.int8 else [])],
+    run_tool("homing-export", [run_dir, "--out", model, *int8],
              folder / "export.log", timeout_s=3600)
     return model
 
@@ -769,6 +779,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "nest (0.8); 0: stop and hover at each point (slower, about 4 min)")
     p.add_argument("--keep-recording", action="store_true",
                    help="keep the raw recorded learning flight (learning/recorded)")
+    p.add_argument("--learn-onboard", action="store_true",
+                   help="train with homing-onboard learn (numpy, as on the companion, no "
+                        "torch) instead of homing-train and homing-export")
     p.add_argument("--pattern-points", type=int, default=None, metavar="N",
                    help="fly only the pattern's first N points (a short flight; default all)")
     p.add_argument("--autopilot", default=None, metavar="URL",
@@ -785,7 +798,8 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         inbound_stop=args.inbound_stop, edge_m=args.edge_m,
         drift=args.drift if args.autopilot is None else "the autopilot's own",
         preset=args.preset, int8=args.int8, train_seed=args.train_seed,
-        max_steps=args.max_steps, camera_size=args.camera_size, camera_fps=args.camera_fps,
+        learn_onboard=args.learn_onboard, max_steps=args.max_steps,
+        camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
         learning_speed_mps=args.learning_speed, quiet=args.quiet, method=args.method,
         autopilot=args.autopilot, pattern_points=args.pattern_points,

@@ -167,3 +167,29 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path, argv: list[str]) -
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "must be >= 1" in r.stderr
     assert not (tmp_path / argv[2]).exists()
+
+
+@pytest.mark.parametrize("onboard, int8, expected", [
+    (True, True, [["homing-onboard", "learn", "FLIGHT", "--out", "train/model-int8.onnx",
+                   "--preset", "fast", "--seed", "4", "--force", "--int8"]]),
+    (True, False, [["homing-onboard", "learn", "FLIGHT", "--out", "train/model.onnx",
+                    "--preset", "fast", "--seed", "4", "--force"]]),
+    (False, True, [["homing-train", "FLIGHT", "--out", "train/run", "--preset", "fast",
+                    "--seed", "4", "--force"],
+                   ["homing-export", "train/run", "--out", "train/model-int8.onnx", "--int8"]]),
+])
+def test_the_training_stage_runs_the_onboard_learner_or_homing_train(
+        tmp_path: Path, monkeypatch, onboard: bool, int8: bool, expected) -> None:
+    from homing.sitl import mission
+
+    calls: list[list[str]] = []
+
+    def record(tool: str, args: list, *_: object, **__: object) -> None:
+        calls.append([tool, *(str(a).replace(f"{tmp_path}/", "") for a in args)])
+
+    monkeypatch.setattr(mission, "run_tool", record)
+    cfg = MissionConfig(out=tmp_path, preset="fast", int8=int8, train_seed=4,
+                        learn_onboard=onboard, quiet=True)
+    model = mission.stage_train(cfg, Path("FLIGHT"), lambda _text: None)
+    assert calls == expected
+    assert model == tmp_path / expected[-1][expected[-1].index("--out") + 1]
