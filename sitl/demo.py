@@ -2,8 +2,9 @@
 
 Embedded defaults, nothing to configure: the forest world (seed 1); the spiral learning flight
 flown by the SITL vehicle in GUIDED and recorded by `homing-onboard record`; `homing-train`
-with the paper preset; `homing-export --int8`; 50 m out and back by drifting odometry to the
-learning area's edge; visual homing by `homing-onboard` against the vehicle's camera stream.
+with the paper preset; `homing-export --int8`; `homing-onboard memory` (the flight's views);
+50 m out and back by drifting odometry to the learning area's edge; visual homing by view
+(`homing-onboard --method view`, docs/homing.md) against the vehicle's camera stream.
 Prints the outcome and where the plots are. Exit code 0 when the vehicle got home, 1 when it
 did not, 3 when a stage failed (it says which and why).
 """
@@ -38,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"homing demo: one {cfg.pattern} mission in the {cfg.world} world (seed {cfg.seed}): "
           f"learning flight in SITL, homing-train --preset {cfg.preset}, homing-export "
           f"{'--int8' if cfg.int8 else ''}, {cfg.outbound_m:g} m out and back by odometry, "
-          f"visual homing with homing-onboard; progress on stderr", flush=True)
+          f"visual homing with homing-onboard --method {cfg.method}; progress on stderr",
+          flush=True)
     t0 = time.monotonic()
     result = run_mission(cfg)
     print_outcome(result.summary, args.out)

@@ -6,15 +6,18 @@
 Stages (docs/mission.md):
 1. learning flight: the SITL vehicle (`homing-sitl run`, no drift: the learning flight's poses
    are the labels) flies the pattern in GUIDED, driven over MAVLink by a ground-station script
-   (gcs_driver.py), hovering at each of the pattern's points, while `homing-onboard record`
-   records frames and telemetry poses; the frame nearest each point is kept as the training
-   view (the paper's 99 + 1 locations).
-2. `homing-train` (paper preset by default) and `homing-export` (int8 by default).
+   (gcs_driver.py), first hovering over the nest until `homing-onboard record` has recorded
+   the view there, then through the pattern's points, while the recorder records frames and
+   telemetry poses; the frame nearest each point is kept as its view (the paper's 99 + 1
+   locations; the nest's is taken from the hover).
+2. `homing-train` (paper preset by default) and `homing-export` (int8 by default); with
+   `--method view` (default) `homing-onboard memory` keeps the views as train/memory.npz.
 3. outbound and inbound: a new SITL session at the nest with odometry drift (the paper's
    1.5 m * N(0, 1) per axis by default); fly `--outbound-m` in a seeded random direction and
    back by odometry, stopping where the estimate says the learning area's edge is
    (`--inbound-stop edge`, default) or home (`--inbound-stop home`).
-4. visual homing: `homing-onboard` against the vehicle and its camera stream.
+4. visual homing: `homing-onboard --method view --memory train/memory.npz` (or `--method
+   network|paper`) against the vehicle and its camera stream.
 5. outcome from the SITL's truth file: success when the true position comes within 0.25 m of
    the nest; steps, final distance, path length, time -> summary.json and trajectory.png.
 """
@@ -39,7 +42,13 @@ from numpy.typing import NDArray
 from homing.deploy import conventions as cv
 from homing.deploy.formats.calib import calibration_hash, load_calibration
 from homing.deploy.formats.homing_log import read_log
-from homing.deploy.formats.learning_flight import FlightMeta, FlightPose, FlightWriter, read_flight
+from homing.deploy.formats.learning_flight import (
+    FlightError,
+    FlightMeta,
+    FlightPose,
+    FlightWriter,
+    read_flight,
+)
 from homing.deploy.formats.truth import TruthRecord, read_truth
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument, conditions_spec
 from homing.sitl.gcs_driver import GcsDriver, GcsError, NedTarget
@@ -55,6 +64,7 @@ SUCCESS_RADIUS_M: Final = 0.25      # issue 9: home = the true position within 0
 EDGE_M: Final = 5.0                 # the learning area's edge: half the 10 x 10 m grid
 WAYPOINT_TOL_M: Final = 0.05        # hover this close to a learning point before moving on
 VIEW_TOL_M: Final = 0.10            # a training view must be this close to its point
+NEST_VIEW_WAIT_S: Final = 120.0     # wait at most this long for the recorder's frames
 # homing-onboard's --method choices (deploy.options.METHODS; a test pins the two together)
 METHODS: Final = ("view", "network", "paper")
 STAGES: Final = ("learning flight", "train + export", "outbound + inbound", "visual homing",
@@ -94,10 +104,10 @@ class MissionConfig:
     homing_conditions: str = "clear"
     quiet: bool = False
     onboard_args: tuple[str, ...] = ()     # passed through to homing-onboard
-    # homing-onboard --method. A mission's flown learning flight has no view at the nest (the
-    # recording starts once the vehicle moves), which homing by view needs, so a mission homes
-    # by the network unless told otherwise; a campaign's rendered flight has one (view).
-    method: str = "network"
+    # homing-onboard --method. view: the learning flight's views as a memory (train/memory.npz),
+    # which needs a view at the nest; the flight has one, recorded while hovering over the nest
+    # before the pattern (hover_for_nest_view). network and paper need no memory.
+    method: str = "view"
     autopilot: str | None = None           # an external autopilot's udpin: URL (no stub)
     pattern_points: int | None = None      # fly only the pattern's first N points
 
@@ -334,19 +344,92 @@ def fly_learning_path(gcs: GcsDriver, offsets_ne: NDArray[np.float64], altitude_
             for (n, e), (_, t) in zip(pts, best, strict=True)]
 
 
+def recorded_poses(recorded: Path) -> tuple[FlightPose, ...]:
+    """The poses `homing-onboard record` has written so far; none while it is starting (no
+    folder, meta.json or header yet)."""
+    try:
+        return read_flight(recorded).poses
+    except FlightError:
+        return ()
+
+
+def nest_frame_time(poses: Sequence[FlightPose], altitude_m: float,
+                    tol_m: float = WAYPOINT_TOL_M) -> float | None:
+    """The capture time of the first pose within `tol_m` (3-D) of the nest at flight altitude
+    (None: none)."""
+    return next((p.t_s for p in poses if math.dist((p.north_m, p.east_m, p.down_m),
+                                                   (0.0, 0.0, -altitude_m)) <= tol_m), None)
+
+
+def wait_recorded(recorder: ToolProcess, recorded: Path,
+                  found: Callable[[Sequence[FlightPose]], float | None], what: str,
+                  timeout_s: float = NEST_VIEW_WAIT_S, tick: Callable[[], None] = lambda: None
+                  ) -> float:
+    """Until the recorder has written a frame that `found` accepts (its capture time);
+    `tick` runs while waiting."""
+    t0 = time.monotonic()
+    while (t := found(recorded_poses(recorded))) is None:
+        if recorder.poll() is not None:
+            raise ToolError(f"homing-onboard record stopped early: {recorder.tail()}")
+        if time.monotonic() > t0 + timeout_s:
+            raise ToolError(f"homing-onboard record wrote no {what} within {timeout_s:g} s "
+                            f"({recorder.tail()})")
+        tick()
+        time.sleep(0.2)
+    return t
+
+
+def hover_for_nest_view(gcs: GcsDriver, recorder: ToolProcess, recorded: Path,
+                        altitude_m: float, dwell_s: float = 1.0) -> Waypoint:
+    """Hover over the nest (yaw north) until `homing-onboard record` has kept a frame there at
+    flight altitude, and at least `dwell_s` after settling: the view at the nest that homing by
+    view needs. Call it with the recorder already recording (`wait_recorded` before the
+    takeoff): it keeps a frame per --min-spacing-m of motion, so its last one is within that
+    of where the vehicle settled. The nest's window for the view selection: from the first
+    frame within WAYPOINT_TOL_M of the nest (or the arrival) to the end of the hover."""
+    target = NedTarget(0.0, 0.0, -altitude_m, 0.0)
+    gcs.wait_arrived(target, WAYPOINT_TOL_M, timeout_s=30.0)
+    t_arrived = time.monotonic()
+    # the setpoint re-sent while waiting: a lost UDP datagram must not let the vehicle wander
+    t_frame = wait_recorded(recorder, recorded, lambda poses: nest_frame_time(poses, altitude_m),
+                            "frame at the nest", tick=lambda: gcs.goto(target))
+    time.sleep(max(0.0, t_arrived + dwell_s - time.monotonic()))
+    return Waypoint(0.0, 0.0, min(t_arrived, t_frame), time.monotonic())
+
+
+def with_nest_view(waypoints: list[Waypoint], nest: Waypoint) -> list[Waypoint]:
+    """The learning points with the nest's window from the hover over it before the pattern
+    (`hover_for_nest_view`); a pattern without the nest (the grid's first N points) gets the
+    nest first."""
+    at_nest = [w.north_m == 0.0 and w.east_m == 0.0 for w in waypoints]
+    if not any(at_nest):
+        return [nest, *waypoints]
+    return [nest if here else w for w, here in zip(waypoints, at_nest, strict=True)]
+
+
+def _distances_m(ned: NDArray[np.float64], north_m: float, east_m: float,
+                 altitude_m: float | None) -> NDArray[np.float64]:
+    """Distances of (N, 3) NED poses from a learning point; given the flight altitude, the
+    height error counts too (a frame taken while climbing over the nest is not its view)."""
+    dz = np.zeros(len(ned)) if altitude_m is None else ned[:, 2] + altitude_m
+    return np.sqrt((ned[:, 0] - north_m) ** 2 + (ned[:, 1] - east_m) ** 2 + dz ** 2)
+
+
 def select_views(recorded: Path, waypoints: list[Waypoint], out: Path, meta_extra: dict[str, Any],
-                 world: World, nest_enu_m: tuple[float, float]) -> dict[str, Any]:
+                 world: World, nest_enu_m: tuple[float, float], altitude_m: float | None = None
+                 ) -> dict[str, Any]:
     """The training flight: per learning point, the recorded frame nearest to it (preferring
-    frames captured while hovering there), within VIEW_TOL_M; written as a flight folder."""
+    frames captured while hovering there), within VIEW_TOL_M (3-D when `altitude_m` is
+    given); written as a flight folder."""
     flight = read_flight(recorded)
     if len(flight) == 0:
         raise ValueError(f"{recorded}: the recorder wrote no frames")
     times = np.array([p.t_s for p in flight.poses])
-    ne = flight.positions_ned_m()
+    ned = np.array([[p.north_m, p.east_m, p.down_m] for p in flight.poses], dtype=np.float64)
     chosen: list[int] = []
     missed = []
     for k, wp in enumerate(waypoints):
-        d = np.hypot(ne[:, 0] - wp.north_m, ne[:, 1] - wp.east_m)
+        d = _distances_m(ned, wp.north_m, wp.east_m, altitude_m)
         hovering = (times >= wp.t_arrived_s) & (times <= wp.t_left_s)
         pool = np.flatnonzero(hovering) if hovering.any() else np.arange(len(times))
         best = int(pool[np.argmin(d[pool])])
@@ -371,12 +454,14 @@ def select_views(recorded: Path, waypoints: list[Waypoint], out: Path, meta_extr
             p = flight.poses[i]
             writer.append(flight.frame(i), FlightPose(p.t_s, p.north_m, p.east_m, p.down_m,
                                                       p.yaw_rad, p.source))
-            errors.append(min(math.hypot(p.north_m - w.north_m, p.east_m - w.east_m)
-                              for w in waypoints))
+            errors.append(min(float(_distances_m(ned[i:i + 1], w.north_m, w.east_m,
+                                                 altitude_m)[0]) for w in waypoints))
+    nest_m = float(_distances_m(ned[sorted(chosen)], 0.0, 0.0, altitude_m).min())
     return {"recorded_frames": len(flight), "views": len(chosen), "points": len(waypoints),
             "points_without_view": missed,
             "view_offset_m_max": round(float(max(errors)), 4),
-            "view_offset_m_mean": round(float(np.mean(errors)), 4)}
+            "view_offset_m_mean": round(float(np.mean(errors)), 4),
+            "nest_view_m": round(nest_m, 4)}
 
 
 def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str, Any]:
@@ -399,16 +484,25 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
             "--min-spacing-m", "0.03"], folder / "recorder.log")
         try:
             with GcsDriver.connect(sitl.peer_urls[0], timeout_s=30.0) as gcs:
+                # the recorder is its own process: on a loaded machine it started recording
+                # 1.5 m into the spiral; the nest's view needs it recording from the takeoff
+                wait_recorded(recorder, folder / "recorded",
+                              lambda poses: poses[0].t_s if poses else None, "first frame")
+                say("recording; taking off")
                 gcs.guided_takeoff(cfg.altitude_m)
-                say(f"airborne; flying the {cfg.pattern} ({len(offsets)} points)")
+                nest_wp = hover_for_nest_view(gcs, recorder, folder / "recorded",
+                                              cfg.altitude_m)
+                say(f"the nest's view recorded ({nest_wp.t_left_s - nest_wp.t_arrived_s:.0f} s"
+                    f" over the nest); flying the {cfg.pattern} ({len(offsets)} points)")
                 t_start = time.monotonic()
                 if cfg.learning_speed_mps > 0:
-                    waypoints = fly_learning_path(gcs, offsets, cfg.altitude_m,
-                                                  cfg.learning_speed_mps, say)
+                    flown = fly_learning_path(gcs, offsets, cfg.altitude_m,
+                                              cfg.learning_speed_mps, say)
                 else:
-                    waypoints = fly_learning_pattern(gcs, offsets, cfg.altitude_m,
-                                                     dwell_s=1.5 / cfg.camera_fps, say=say)
+                    flown = fly_learning_pattern(gcs, offsets, cfg.altitude_m,
+                                                 dwell_s=1.5 / cfg.camera_fps, say=say)
                 t_end = time.monotonic()
+                waypoints = with_nest_view(flown, nest_wp)
                 gcs.goto(NedTarget(0.0, 0.0, -cfg.altitude_m, 0.0))
             if recorder.poll() is not None:
                 raise ToolError(f"homing-onboard record stopped early: {recorder.tail()}")
@@ -423,15 +517,17 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
                         {"pattern": cfg.pattern, "altitude_m": cfg.altitude_m,
                          "flown_in": (f"the autopilot at {cfg.autopilot}" if cfg.autopilot
                                       else "homing-sitl run") + " (GUIDED, homing-sitl mission)"},
-                        world, nest)
+                        world, nest, altitude_m=cfg.altitude_m)
     info.update(t_start_s=t_start, t_end_s=t_end, flight_time_s=round(t_end - t_start, 1),
+                nest_hover_s=round(nest_wp.t_left_s - nest_wp.t_arrived_s, 1),
                 truth=truth,
                 calibration_hash=calibration_hash(load_calibration(folder / "calib.yaml")))
     if not cfg.keep_recording:
         shutil.rmtree(folder / "recorded")
     write_json(folder / "learning.json", info)
     say(f"{info['views']} views from {info['recorded_frames']} recorded frames "
-        f"(nearest {info['view_offset_m_mean']:.3f} m from their points on average)")
+        f"(nearest {info['view_offset_m_mean']:.3f} m from their points on average; "
+        f"the nearest to the nest {info['nest_view_m']:.3f} m from it)")
     return info
 
 
@@ -714,7 +810,7 @@ def _learning_truth(learning_json: Path) -> dict[str, Any]:
 # --- CLI ------------------------------------------------------------------------------------
 
 
-def add_mission_arguments(p: argparse.ArgumentParser, method: str = "network") -> None:
+def add_mission_arguments(p: argparse.ArgumentParser, method: str = "view") -> None:
     """Options shared by the mission and the campaign."""
     p.add_argument("--world", choices=KINDS, default="forest", help="world kind (forest)")
     p.add_argument("--seed", type=int, default=1, help="world, vehicle and drift seed (1)")

@@ -6,7 +6,9 @@ gets that port as `--autopilot udpin:...`. A short mission: the spiral's first 2
 240 px follow camera, `--preset fast`, 2 m out and back to 1 m, 3 homing steps. Checked: every
 stage ran, against that process (its own truth file shows the flight), with no simulator of
 the mission's own; the truth source is reported; the mission's truth from the link agrees
-with the stand-in's own truth where the vehicle rests.
+with the stand-in's own truth where the vehicle rests; the flown learning flight has its view
+at the nest (at flight altitude) and the mission homes by view (its default) with the memory
+it built from that flight.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from homing.deploy.formats.learning_flight import read_flight
 from homing.deploy.formats.truth import read_truth
-from homing.sitl.mission import STAGES
+from homing.deploy.formats.view_memory import load_view_memory
+from homing.sitl.mission import ALTITUDE_M, STAGES
 from homing.sitl.pose_follow import ESTIMATE
 from homing.sitl.process import SitlProcess
 from homing.sitl.world import build_world
@@ -65,6 +69,16 @@ def test_mission_against_an_external_autopilot(tmp_path: Path) -> None:
         assert not (out / stage / "sitl.log").exists()
         assert (out / stage / "camera.log").exists() and (out / stage / "calib.yaml").exists()
     assert summary["learning"]["views"] >= 20 and summary["learning"]["points"] == 24
+    # the view at the nest, recorded hovering over it at flight altitude, within a few cm
+    flight = read_flight(out / "learning" / "flight")
+    nest_m = min(math.dist((p.north_m, p.east_m, p.down_m), (0.0, 0.0, -ALTITUDE_M))
+                 for p in flight.poses)
+    assert nest_m <= 0.05 and summary["learning"]["nest_view_m"] == pytest.approx(nest_m,
+                                                                                   abs=1e-4)
+    # homing by view, the default, with the memory made from that flight
+    assert summary["config"]["method"] == "view"
+    memory = load_view_memory(out / "train" / "memory.npz")
+    assert len(memory.distances_m) == len(flight) and memory.distances_m.min() <= 0.05
     # the stand-in flew it: armed in GUIDED, out 2 m east of the nest and back
     flown = [r for r in stub_truth if r.armed]
     assert flown and {r.mode for r in flown} >= {"GUIDED"}
@@ -73,6 +87,7 @@ def test_mission_against_an_external_autopilot(tmp_path: Path) -> None:
     steps = [x for x in map(json.loads, (out / "homing" / "homing.jsonl").read_text()
                             .splitlines()) if x.get("event") == "step" and x.get("command")]
     assert summary["outcome"]["steps_total"] == len(steps) and 1 <= len(steps) <= 3
+    assert all("nest_ratio" in x["view"] for x in steps)
     # the mission's truth (from the link) is where the stand-in says it was, at rest
     link = read_truth(out / "homing" / "truth.jsonl")
     last = link[-1]

@@ -1,8 +1,10 @@
 """The mission's and the campaign's pure parts: outcome from the truth, learning-view
-selection, starting points, mean trajectories, summaries, option checks, CLI errors."""
+selection (the nest's view among them), starting points, mean trajectories, summaries, option
+checks, the default method, CLI errors."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import subprocess
 import sys
@@ -22,9 +24,14 @@ from homing.sitl.campaign import (
 from homing.sitl.mission import (
     MissionConfig,
     Waypoint,
+    add_arguments,
+    config_from_args,
     homing_outcome,
+    nest_frame_time,
+    recorded_poses,
     select_views,
     truth_track,
+    with_nest_view,
 )
 from homing.sitl.render import default_lens
 from homing.sitl.world import build_world
@@ -97,6 +104,62 @@ def test_select_views_keeps_the_frame_nearest_each_point(tmp_path: Path) -> None
     far = [Waypoint(5.0, 5.0, 0, 1)] * 4 + waypoints[:1]
     with pytest.raises(ValueError, match="only 1 of 5 learning points"):
         select_views(recorded, far, tmp_path / "flight2", {}, world, NEST)
+
+
+def _record_climb_and_hover(folder: Path) -> list[np.ndarray]:
+    """A recorder's flight: the climb over the nest (a frame per 0.3 m up to 1.8 m), a frame
+    2 cm beside the nest at 1.89 m, then 1 m north."""
+    poses = [(0.0, 0.0, -h) for h in np.arange(0.3, 1.81, 0.3)]
+    poses += [(0.0, 0.02, -1.89), (0.5, 0.0, -1.89), (1.0, 0.0, -1.89)]
+    frames = []
+    with FlightWriter(folder, FlightMeta(lens=default_lens(64), nest_ned_m=(0.0, 0.0))) as w:
+        for k, (n, e, d) in enumerate(poses):
+            frames.append(np.full((64, 64), k, dtype=np.uint8))
+            w.append(frames[-1], FlightPose(float(k), n, e, d, 0.0, "ekf"))
+    return frames
+
+
+def test_the_nest_view_is_the_frame_at_flight_altitude(tmp_path: Path) -> None:
+    recorded = tmp_path / "recorded"
+    assert recorded_poses(recorded) == ()       # the recorder has not started yet
+    frames = _record_climb_and_hover(recorded)
+    poses = recorded_poses(recorded)
+    assert len(poses) == 9
+    # the climb's frames are over the nest but low: the first at the nest is the one at 1.89 m
+    assert nest_frame_time(poses, 1.89) == 6.0
+    assert nest_frame_time(poses, 1.89, tol_m=0.01) is None
+    # the hover's window holds the climb too; with the altitude the frame at 1.89 m is chosen,
+    # without it (horizontal distance only) the climb's first frame, 1.6 m low
+    points = [Waypoint(0.0, 0.0, 0.0, 6.5), Waypoint(0.5, 0.0, 6.5, 7.5),
+              Waypoint(1.0, 0.0, 7.5, 8.5)]
+    info = select_views(recorded, points, tmp_path / "flight", {}, build_world("landmarks", 1),
+                        NEST, altitude_m=1.89)
+    flight = read_flight(tmp_path / "flight")
+    assert np.array_equal(flight.frame(0), frames[6]) and info["views"] == 3
+    assert info["nest_view_m"] == pytest.approx(0.02)
+    assert info["view_offset_m_max"] == pytest.approx(0.02)
+    flat = select_views(recorded, points, tmp_path / "flat", {}, build_world("landmarks", 1),
+                        NEST)
+    assert np.array_equal(read_flight(tmp_path / "flat").frame(0), frames[0])
+    assert flat["nest_view_m"] == 0.0
+
+
+def test_the_nest_point_takes_the_hover_window() -> None:
+    hover = Waypoint(0.0, 0.0, 1.0, 9.0)
+    flown = [Waypoint(0.0, 0.0, 20.0, 21.0), Waypoint(0.06, -0.02, 21.0, 22.0)]
+    assert with_nest_view(flown, hover) == [hover, flown[1]]
+    # a pattern without the nest (the grid's first points) gets it first: one point more
+    grid = [Waypoint(-5.0, -5.0, 30.0, 31.0), Waypoint(-5.0, -4.0, 32.0, 33.0)]
+    assert with_nest_view(grid, hover) == [hover, *grid]
+
+
+def test_a_mission_homes_by_view_by_default() -> None:
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert config_from_args(p.parse_args(["--out", "m"])).method == "view"
+    assert MissionConfig(out=Path("m")).method == "view"
+    for method in ("network", "paper"):
+        assert config_from_args(p.parse_args(["--out", "m", "--method", method])).method == method
 
 
 def test_starting_points_are_on_the_edge_first_north_clockwise() -> None:
