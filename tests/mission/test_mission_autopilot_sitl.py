@@ -79,6 +79,9 @@ def test_mission_against_an_external_autopilot(tmp_path: Path) -> None:
     assert summary["config"]["method"] == "view"
     memory = load_view_memory(out / "train" / "memory.npz")
     assert len(memory.distances_m) == len(flight) and memory.distances_m.min() <= 0.05
+    # ... and never a training location (homing-train excludes the nest's 0.05 m)
+    trained = json.loads((out / "train" / "run" / "summary.json").read_text())
+    assert memory.nest_index() in trained["excluded_locations"]
     # the stand-in flew it: armed in GUIDED, out 2 m east of the nest and back
     flown = [r for r in stub_truth if r.armed]
     assert flown and {r.mode for r in flown} >= {"GUIDED"}
