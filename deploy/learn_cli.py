@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
                            training=summary,
                            forward=lambda views: forward_panoramas(result.state, views),
                            reference_name="numpy (homing-onboard learn)", int8=args.int8,
-                           seed=args.seed)
+                           seed=args.seed, eval_batch=1)  # a view at a time: 370 MB less
         summary["total_time_s"] = round(time.perf_counter() - t_start, 3)
         write_text_atomically(work / "summary.json", json.dumps(summary, indent=1) + "\n")
         line.update(train_error_deg_mean=round(summary["train_error_deg_mean"], 3),

@@ -150,12 +150,13 @@ def _reference(forward: Forward, panoramas: NDArray[np.uint8]) -> NDArray:
     return out
 
 
-def evaluate(forward: Forward, fp32: ModelProto, int8: ModelProto | None, views: Views
-             ) -> Figures:
-    """One streaming pass over the evaluation views through `forward`, fp32 and int8."""
+def evaluate(forward: Forward, fp32: ModelProto, int8: ModelProto | None, views: Views,
+             batch: int = _BATCH) -> Figures:
+    """One streaming pass over the evaluation views through `forward`, fp32 and int8, `batch`
+    views at a time (onnxruntime's arena grows with it: about 180 MB a session at 32)."""
     sessions = [open_session(encode(m)) for m in (fp32, int8) if m is not None]
     out_max, fp_par, q_par, fp_err, q_err = 0.0, [], [], [], []
-    for pano, truth in views.batches(views.eval_indices):
+    for pano, truth in views.batches(views.eval_indices, batch):
         ref = _reference(forward, pano)
         outs = [s.run([OUTPUT_NAME], {INPUT_NAME: pano})[0] for s in sessions]
         out_max = max(out_max, float(np.abs(outs[0] - ref).max()))
@@ -285,7 +286,8 @@ def write_model(state: dict[str, NDArray[np.float32]], lens: LensModel, out: Pat
                 eval_gaze_step_deg: int = 10, seed: int = 0,
                 scheme: Int8Scheme = WEIGHTS_ONLY, calib_samples: int = 256,
                 tools: Mapping[str, str | None] | None = None,
-                check: Callable[[bytes], None] | None = None) -> dict[str, Any]:
+                check: Callable[[bytes], None] | None = None,
+                eval_batch: int = _BATCH) -> dict[str, Any]:
     """Write `out` (tmp + replace) and return summary_line's dict.
 
     `forward(panoramas uint8 (n, 201, 1800)) -> (n, 2)` is the network the fp32 graph must
@@ -295,7 +297,8 @@ def write_model(state: dict[str, NDArray[np.float32]], lens: LensModel, out: Pat
     or 32 synthetic views without a dataset. homing-export's extras: `scheme` (the int8
     scheme; weights only by default), `calib_samples` (views a calibrated scheme gets), `tools`
     (its torch and onnx versions for homing.exporter) and `check` (called with the file's bytes
-    before they are written)."""
+    before they are written). `eval_batch`: views per evaluation batch (the onboard learner
+    takes 1, which keeps the peak memory low)."""
     layers = tuple(int8_layers) if int8 else ()
     bad = [name for name in layers if name not in INT8_LAYERS]
     if bad or (int8 and not layers):
@@ -310,7 +313,7 @@ def write_model(state: dict[str, NDArray[np.float32]], lens: LensModel, out: Pat
     # what is evaluated is what is written: the gaze path behind its If (bearing_graph.py)
     fp32 = gate_gaze_path(fp32)
     q = None if q is None else gate_gaze_path(q)
-    figures = evaluate(forward, fp32, q, views)
+    figures = evaluate(forward, fp32, q, views, eval_batch)
     if not figures.output_abs_max <= FP32_TOLERANCE:
         raise ExportError(f"fp32 graph differs from {reference_name} by "
                           f"{figures.output_abs_max:.3g} (> {FP32_TOLERANCE:g}); not writing "
