@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from homing.deploy import conventions as cv
 from homing.deploy import learn_cli
@@ -255,3 +256,33 @@ def test_bad_options_are_named(tmp_path, capsys, argv, message) -> None:
 def test_a_missing_flight_is_named(tmp_path, capsys) -> None:
     code = onboard_main(["learn", str(tmp_path / "nope"), "--out", str(tmp_path / "m.onnx")])
     assert code == 2 and "nope" in capsys.readouterr().err
+
+
+def test_learn_reports_over_a_real_link_and_never_commands(tmp_path, capsys) -> None:
+    """Through the bridge to a raw-pymavlink autopilot on 127.0.0.1: STATUSTEXT at the start,
+    every 10 % and the end, hm_learn up to 100, and not one command, mode or setpoint."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "bridge"))
+    from bridge_fake_autopilot import FakeAutopilot
+
+    flight = _flight(tmp_path / "flight")
+    with FakeAutopilot() as ap:
+        code = onboard_main(["learn", str(flight), "--out", str(tmp_path / "m.onnx"),
+                             "--preset", "fast", "--max-samples", "80", "--quiet",
+                             "--mavlink", ap.url, "--heartbeat-timeout", "5"])
+        assert code == 0, capsys.readouterr().err
+        texts = [bytes(r.msg.text, "ascii", "replace").decode() if isinstance(r.msg.text, str)
+                 else r.msg.text.decode() for r in ap.messages("STATUSTEXT")]
+        values = [(r.msg.name, r.msg.value) for r in ap.messages("NAMED_VALUE_FLOAT")]
+        kinds = {r.msg.get_type() for r in ap.received}
+        commands = {r.msg.command for r in ap.messages("COMMAND_LONG")}
+    assert texts[0].startswith("learn: training fast, 80 samples of 4 views")
+    assert sum(t.startswith("learn: ") and "% (" in t for t in texts) == 10
+    assert any(t.startswith("learn: done: ") for t in texts)
+    percents = [v for n, v in values if n == learn_cli.VALUE_NAME]
+    assert percents[-1] == pytest.approx(100.0) and percents == sorted(percents)
+    # the bridge asks for its telemetry streams (SET_MESSAGE_INTERVAL, REQUEST_MESSAGE): no
+    # arming, mode, takeoff or setpoint
+    assert commands <= {mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE}
+    assert not kinds & {"COMMAND_INT", "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED",
+                        "SET_POSITION_TARGET_GLOBAL_INT"}
