@@ -170,6 +170,8 @@ def run(args: argparse.Namespace) -> int:
 
     work = work_folder(args)
     check_paths(args, work)
+    if args.nice < 0:
+        raise UsageError(f"--nice must be >= 0 (a lower priority), got {args.nice}")
     if args.exclude_radius < 0:
         raise UsageError(f"--exclude-radius must be >= 0 m, got {args.exclude_radius}")
     config = LearnConfig(preset=PRESETS[args.preset], seed=args.seed, epochs=args.epochs,

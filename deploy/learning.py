@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -159,6 +160,7 @@ def save_checkpoint(path: Path, key: str, state: State, adam: Adam, plateau: Pla
     with open(tmp, "wb") as f:
         np.savez(f, doc=np.array(json.dumps(doc)), losses=losses, lrs=lrs, **arrays)
         f.flush()
+        os.fsync(f.fileno())  # on the disk before the rename: a power cut keeps one whole
     tmp.replace(path)
 
 
@@ -243,13 +245,14 @@ def learn(dataset: PanoramaDataset, config: LearnConfig, work: Path | None = Non
             run.seen_in_epoch += len(idx)
             if progress is not None:
                 progress(run.seen, loss)
+            stopping = stop is not None and run.seen < total and stop()
             if path is not None and (run.seen - last_saved >= config.checkpoint_every
-                                     or (stop is not None and stop())):
+                                     or stopping):
                 run.time_s = time.perf_counter() - t0
                 save_checkpoint(path, key, state, adam, plateau, run, losses, lrs)
                 last_saved = run.seen
-                if stop is not None and stop():
-                    return LearnResult(state, losses[:step], lrs[:step], run, resumed_from)
+            if stopping:  # a stop at the last sample is too late: the run is done
+                return LearnResult(state, losses[:step], lrs[:step], run, resumed_from)
         # The authors step the scheduler once per epoch on the epoch's summed loss.
         first = step_count(per_epoch, run.seen - run.seen_in_epoch, batch)
         epoch_loss = float(losses[first:step].sum() * batch)

@@ -99,6 +99,18 @@ def test_a_resume_across_an_epoch_boundary_keeps_the_order_and_the_scheduler(tmp
         assert np.array_equal(resumed.state[key], value), key
 
 
+def test_a_stop_at_the_last_sample_leaves_the_run_done(tmp_path) -> None:
+    ds = _dataset()
+    config = LearnConfig(preset=SMALL, seed=4, max_samples=100)
+    done = learn(ds, config, tmp_path, stop=lambda: True)   # asked to stop at every step
+    assert done.progress.seen == 2 and done.resumed_from == 0   # stopped after the first
+    finished = learn(ds, config, tmp_path)
+    assert finished.progress.seen == 100 and finished.progress.epoch_losses
+    again = learn(ds, config, tmp_path, stop=lambda: True)   # resumes a finished run
+    assert again.resumed_from == 100 and again.progress.seen == 100
+    assert again.progress.epoch_losses == finished.progress.epoch_losses
+
+
 def test_another_runs_checkpoint_is_refused_by_name(tmp_path) -> None:
     ds = _dataset()
     learn(ds, LearnConfig(preset=SMALL, seed=1, max_samples=40), tmp_path)
@@ -246,6 +258,7 @@ def test_learn_runs_with_torch_and_onnx_absent(tmp_path) -> None:
     (["--epochs", "0"], "--epochs must be > 0"),
     (["--max-samples", "0"], "--max-samples must be >= 1"),
     (["--exclude-radius", "-1"], "--exclude-radius must be >= 0"),
+    (["--nice", "-5"], "--nice must be >= 0"),
 ])
 def test_bad_options_are_named(tmp_path, capsys, argv, message) -> None:
     flight = _flight(tmp_path / "flight")
