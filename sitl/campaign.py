@@ -60,7 +60,7 @@ from homing.sitl.mission import (
     visual_homing,
     write_json,
 )
-from homing.sitl.mission_external import listen_address
+from homing.sitl.mission_external import relay_url
 from homing.sitl.mission_tools import ToolError, run_tool
 
 PROG: Final = "homing-sitl campaign"
@@ -118,7 +118,7 @@ class CampaignConfig:
             if not ok:
                 raise ValueError(message)
         if self.autopilot is not None:
-            listen_address(self.autopilot)   # a ValueError saying which URLs serve
+            relay_url(self.autopilot)   # a ValueError saying which URLs serve
 
     def mission(self, out: Path) -> MissionConfig:
         """The mission settings a run shares (vehicle, camera, world)."""

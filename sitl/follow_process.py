@@ -10,8 +10,9 @@ set: on a real setup MAVProxy's --out or mavlink-router, here `MavlinkRelay`:
         with CameraFollowProcess(cam_url, world="landmarks") as camera:
             ...   # camera.camera_url, camera.status_lines(), camera.stderr
 
-The relay forwards every datagram of the autopilot to each output (muted ones excepted) and
-what the talking-back output sends to the autopilot, as mavlink-router does.
+The relay forwards everything the autopilot sends (datagrams of a udpout: endpoint, or the
+byte stream of a tcp: server) to each output (muted ones excepted) and what the talking-back
+outputs send to the autopilot, as mavlink-router does.
 """
 
 from __future__ import annotations
@@ -33,20 +34,38 @@ from homing.sitl.process import ChildProcess, SitlError, free_port
 
 
 class MavlinkRelay:
-    """Binds the port a `udpout:` autopilot endpoint sends to; fans its datagrams out."""
+    """Shares one autopilot link with several peers on loopback UDP, as mavlink-router does.
 
-    def __init__(self, autopilot_udpout_url: str) -> None:
-        scheme, host, port = autopilot_udpout_url.split(":")
-        if scheme != "udpout":
-            raise ValueError(f"the relay needs the autopilot's udpout: endpoint, got "
-                             f"{autopilot_udpout_url!r}")
+    `udpout:HOST:PORT`: binds the port an autopilot's udpout endpoint sends to (the autopilot
+    is whoever sends there). `tcp:HOST:PORT`: connects to an autopilot's TCP server (ArduPilot
+    SITL's 5760, which takes one client) and relays its byte stream; pymavlink's parser joins
+    frames split across datagrams, so the stream is forwarded in the chunks it arrives in."""
+
+    def __init__(self, autopilot_url: str, connect_timeout_s: float = 10.0) -> None:
+        scheme, host, port = autopilot_url.split(":")
+        if scheme not in ("udpout", "tcp"):
+            raise ValueError(f"the relay needs the autopilot's udpout: endpoint or tcp: server, "
+                             f"got {autopilot_url!r}")
+        self._tcp: socket.socket | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind((host, int(port)))
+        if scheme == "tcp":
+            try:
+                self._tcp = socket.create_connection((host, int(port)),
+                                                     timeout=connect_timeout_s)
+            except OSError as e:
+                self._sock.close()
+                raise SitlError(f"cannot connect to the autopilot at {autopilot_url}: {e}"
+                                ) from None
+            self._tcp.setblocking(False)
+            self._sock.bind(("127.0.0.1", 0))   # the peers' datagrams come back here
+        else:
+            self._sock.bind((host, int(port)))
         self._sock.setblocking(False)
         self._autopilot: tuple[str, int] | None = None
         self._outputs: dict[tuple[str, int], bool] = {}   # address -> talks back
         self.muted: set[str] = set()
         self.forwarded = 0
+        self.autopilot_closed = False   # tcp: the server ended the connection
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mavlink-relay", daemon=True)
 
@@ -63,26 +82,65 @@ class MavlinkRelay:
     def _loop(self) -> None:
         with selectors.DefaultSelector() as sel:
             sel.register(self._sock, selectors.EVENT_READ)
+            if self._tcp is not None:
+                sel.register(self._tcp, selectors.EVENT_READ)
             while not self._stop.is_set():
-                if not sel.select(0.1):
-                    continue
-                while True:
-                    try:
-                        data, sender = self._sock.recvfrom(65535)
-                    except (BlockingIOError, ConnectionRefusedError):
-                        break
-                    self._route(data, sender)
+                for key, _ in sel.select(0.1):
+                    if key.fileobj is self._tcp:
+                        self._read_tcp(sel)
+                    else:
+                        self._read_udp()
+
+    def _read_udp(self) -> None:
+        while True:
+            try:
+                data, sender = self._sock.recvfrom(65535)
+            except (BlockingIOError, ConnectionRefusedError):
+                return
+            self._route(data, sender)
+
+    def _read_tcp(self, sel: selectors.BaseSelector) -> None:
+        assert self._tcp is not None
+        try:
+            data = self._tcp.recv(65507)   # at most one UDP datagram
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self.autopilot_closed = True
+            sel.unregister(self._tcp)
+            return
+        self._fan_out(data)
 
     def _route(self, data: bytes, sender: tuple[str, int]) -> None:
         if sender in self._outputs:
-            if self._outputs.get(sender) and self._autopilot is not None:
-                self._send(data, self._autopilot)
+            if self._outputs.get(sender):
+                self._to_autopilot(data)
             return
+        if self._tcp is not None:
+            return   # a stranger on the relay's own port: the autopilot is on TCP
         self._autopilot = sender  # anyone else is the autopilot's endpoint
+        self._fan_out(data)
+
+    def _fan_out(self, data: bytes) -> None:
         for address in list(self._outputs):
             if f"udpin:{address[0]}:{address[1]}" not in self.muted:
                 self._send(data, address)
                 self.forwarded += 1
+
+    def _to_autopilot(self, data: bytes) -> None:
+        if self._tcp is not None:
+            if not self.autopilot_closed:
+                try:
+                    self._tcp.setblocking(True)   # a datagram is small: sendall finishes
+                    self._tcp.sendall(data)
+                except OSError:
+                    self.autopilot_closed = True
+                finally:
+                    self._tcp.setblocking(False)
+        elif self._autopilot is not None:
+            self._send(data, self._autopilot)
 
     def _send(self, data: bytes, address: tuple[str, int]) -> None:
         try:
@@ -95,6 +153,8 @@ class MavlinkRelay:
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._sock.close()
+        if self._tcp is not None:
+            self._tcp.close()
 
     def __enter__(self) -> MavlinkRelay:
         return self.start()

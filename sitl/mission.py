@@ -52,7 +52,7 @@ from homing.deploy.formats.learning_flight import (
 from homing.deploy.formats.truth import TruthRecord, read_truth
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument, conditions_spec
 from homing.sitl.gcs_driver import GcsDriver, GcsError, NedTarget
-from homing.sitl.mission_external import listen_address, start_external
+from homing.sitl.mission_external import relay_url, start_external
 from homing.sitl.mission_tools import ToolError, ToolProcess, run_tool
 from homing.sitl.patterns import grid_offsets, spiral_offsets
 from homing.sitl.process import SitlError, SitlProcess
@@ -137,7 +137,7 @@ class MissionConfig:
             if not ok:
                 raise ValueError(message)
         if self.autopilot is not None:
-            listen_address(self.autopilot)   # a ValueError saying which URLs serve
+            relay_url(self.autopilot)   # a ValueError saying which URLs serve
 
     def direction_rad(self) -> float:
         """The outbound direction, NED yaw (seeded, so a mission is repeatable)."""

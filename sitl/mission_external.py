@@ -4,7 +4,9 @@
 
 URL is where the autopilot's MAVLink arrives (udpin:HOST:PORT, or udp:HOST:PORT): the port
 that MAVProxy's or mavlink-router's `--out`, PX4's onboard link (14540) or `homing-sitl run
---mavlink udpout:HOST:PORT` sends to. The mission binds it and shares the link as
+--mavlink udpout:HOST:PORT` sends to; or an autopilot's TCP server, tcp:HOST:PORT (ArduPilot
+SITL's SERIAL0 on 5760, no MAVProxy needed). The mission binds it (or connects) and shares
+the link as
 mavlink-router does (sitl/follow_process.py `MavlinkRelay`): the ground-station script and
 the onboard tool talk through it; the follow camera (`homing-sitl camera --follow`) and the
 truth recorder only listen. Per stage (learning flight, homing) a fresh camera and truth file,
@@ -49,17 +51,19 @@ SOURCE_NOTES: Final = {
 }
 
 
-def listen_address(url: str) -> tuple[str, int]:
-    """(host, port) of a udpin:/udp: URL; anything else is a ValueError saying why."""
+def relay_url(url: str) -> str:
+    """The relay's end of an --autopilot URL: udpin:/udp:HOST:PORT (where the autopilot's
+    datagrams arrive) -> udpout:HOST:PORT, tcp:HOST:PORT (an autopilot's TCP server) as it is;
+    anything else is a ValueError saying what serves."""
     scheme, _, rest = url.partition(":")
     host, _, port = rest.rpartition(":")
-    if scheme not in ("udpin", "udp") or not host or not port.isdigit():
+    if scheme not in ("udpin", "udp", "tcp") or not host or not port.isdigit():
         raise ValueError(
             f"--autopilot {url!r}: give the UDP port the autopilot's MAVLink arrives at, "
             "udpin:HOST:PORT (e.g. MAVProxy --out udp:127.0.0.1:14551 -> "
-            "udpin:127.0.0.1:14551; PX4's onboard link -> udpin:0.0.0.0:14540); a tcp: port "
-            "takes one client, so put MAVProxy or mavlink-router in front of it")
-    return host, int(port)
+            "udpin:127.0.0.1:14551; PX4's onboard link -> udpin:0.0.0.0:14540), or its TCP "
+            "server, tcp:HOST:PORT (ArduPilot SITL: tcp:127.0.0.1:5760, which takes one client)")
+    return f"tcp:{host}:{port}" if scheme == "tcp" else f"udpout:{host}:{port}"
 
 
 class LinkTruth:
@@ -154,9 +158,9 @@ def start_external(url: str, folder: Path, *, world: str, seed: int,
                    conditions: str = "clear") -> Iterator[ExternalVehicle]:
     """The relay on the autopilot's port, the follow camera (calibration in
     folder/calib.yaml, stderr in folder/camera.log) and the truth (folder/truth.jsonl)."""
-    host, port = listen_address(url)
+    endpoint = relay_url(url)
     folder.mkdir(parents=True, exist_ok=True)
-    with MavlinkRelay(f"udpout:{host}:{port}") as relay:
+    with MavlinkRelay(endpoint) as relay:
         peers = [relay.add_output(talks_back=True), relay.add_output(talks_back=True)]
         camera_link, truth_link = relay.add_output(), relay.add_output()
         truth = LinkTruth(truth_link, folder / "truth.jsonl", origin_enu_m).start()

@@ -16,7 +16,7 @@ from homing.deploy.formats.truth import read_truth
 from homing.sitl.autopilot_messages import LOCATION_SCALING_M_PER_E7
 from homing.sitl.gcs_driver import GcsDriver, GcsError
 from homing.sitl.mission import MissionConfig, pattern_offsets_ne
-from homing.sitl.mission_external import LinkTruth, listen_address
+from homing.sitl.mission_external import LinkTruth, relay_url
 from homing.sitl.pose_follow import ESTIMATE
 from homing.sitl.process import free_port
 
@@ -35,30 +35,91 @@ def heartbeat(custom_mode: int, armed: bool, autopilot: int = mav2.MAV_AUTOPILOT
         mav2.MAV_TYPE_QUADROTOR, autopilot, base, custom_mode, mav2.MAV_STATE_ACTIVE, 3))
 
 
-@pytest.mark.parametrize(("url", "address"), [
-    ("udpin:127.0.0.1:14551", ("127.0.0.1", 14551)),
-    ("udp:0.0.0.0:14540", ("0.0.0.0", 14540)),
+@pytest.mark.parametrize(("url", "relay"), [
+    ("udpin:127.0.0.1:14551", "udpout:127.0.0.1:14551"),
+    ("udp:0.0.0.0:14540", "udpout:0.0.0.0:14540"),
+    ("tcp:127.0.0.1:5760", "tcp:127.0.0.1:5760"),
 ])
-def test_listen_address_of_a_udp_url(url: str, address: tuple[str, int]) -> None:
-    assert listen_address(url) == address
+def test_the_relay_end_of_an_autopilot_url(url: str, relay: str) -> None:
+    assert relay_url(url) == relay
 
 
-@pytest.mark.parametrize("url", ["tcp:127.0.0.1:5760", "udpout:127.0.0.1:14550",
-                                 "udpin:14550", "/dev/ttyACM0"])
+@pytest.mark.parametrize("url", ["udpout:127.0.0.1:14550", "udpin:14550", "/dev/ttyACM0",
+                                 "tcp:5760"])
 def test_other_urls_are_refused_saying_what_serves(url: str) -> None:
-    with pytest.raises(ValueError, match=r"--autopilot .*udpin:HOST:PORT.*MAVProxy"):
-        listen_address(url)
+    with pytest.raises(ValueError, match=r"--autopilot .*udpin:HOST:PORT.*tcp:HOST:PORT"):
+        relay_url(url)
     with pytest.raises(ValueError, match="--autopilot"):
         MissionConfig(out=Path("m"), autopilot=url)
 
 
-def test_cli_refuses_a_tcp_autopilot_in_one_line(tmp_path: Path) -> None:
+def test_cli_refuses_a_udpout_autopilot_in_one_line(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "homing.sitl.cli", "mission", "--out", "m",
-                        "--autopilot", "tcp:127.0.0.1:5760"], cwd=tmp_path,
+                        "--autopilot", "udpout:127.0.0.1:14550"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "--autopilot" in r.stderr
     assert not (tmp_path / "m").exists()
+
+
+def test_the_relay_shares_an_autopilots_tcp_server(tmp_path: Path) -> None:
+    """ArduPilot SITL's tcp:5760 takes one client: the relay is it, and fans the stream out.
+    A heartbeat split over two TCP segments reaches both peers whole; what the talking peer
+    sends reaches the server; the listening peer's datagrams do not."""
+    import socket
+    import time
+
+    from pymavlink import mavutil
+
+    from homing.sitl.follow_process import MavlinkRelay
+
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(10)
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = mav.heartbeat_encode(mavutil.mavlink.MAV_TYPE_QUADROTOR,
+                              mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 0).pack(mav)
+    with MavlinkRelay(f"tcp:127.0.0.1:{server.getsockname()[1]}") as relay:
+        conn, _ = server.accept()
+        talker_url, listener_url = relay.add_output(talks_back=True), relay.add_output()
+        talker = mavutil.mavlink_connection(talker_url, source_system=255)
+        listener = mavutil.mavlink_connection(listener_url, source_system=254)
+        try:
+            got = []
+            deadline = time.monotonic() + 10
+            while len(got) < 2 and time.monotonic() < deadline:
+                conn.sendall(hb[:7])
+                time.sleep(0.05)
+                conn.sendall(hb[7:])
+                got = [p.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+                       for p in (talker, listener)]
+                got = [m for m in got if m is not None]
+            assert [m.get_srcSystem() for m in got] == [1, 1]
+            talker.mav.named_value_float_send(0, b"from_gcs", 1.5)
+            listener.mav.named_value_float_send(0, b"listener", 2.5)
+            conn.settimeout(5)
+            parser = mavutil.mavlink.MAVLink(None)
+            names: list[str] = []
+            deadline = time.monotonic() + 5
+            while "from_gcs" not in names and time.monotonic() < deadline:
+                for m in parser.parse_buffer(conn.recv(4096)) or []:
+                    names.append(m.name)
+            time.sleep(0.3)   # the listener's datagram, had it been forwarded, is here now
+            conn.setblocking(False)
+            try:
+                for m in parser.parse_buffer(conn.recv(4096)) or []:
+                    names.append(m.name)
+            except BlockingIOError:
+                pass
+            assert names == ["from_gcs"]
+            conn.close()
+            deadline = time.monotonic() + 5
+            while not relay.autopilot_closed and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert relay.autopilot_closed
+        finally:
+            talker.close()
+            listener.close()
+            server.close()
 
 
 def test_pattern_points_fly_the_first_points_only() -> None:
@@ -197,7 +258,7 @@ def test_an_airborne_guided_vehicle_is_flown_without_arming_or_takeoff() -> None
 @pytest.mark.parametrize(("options", "message"), [
     ({"jobs": 2}, "--autopilot with --jobs 2 --executor local: one vehicle"),
     ({"executor": "ray"}, "--autopilot with --jobs 1 --executor ray: one vehicle"),
-    ({"autopilot": "tcp:127.0.0.1:5760"}, "--autopilot 'tcp:127.0.0.1:5760'"),
+    ({"autopilot": "udpout:127.0.0.1:14550"}, "--autopilot 'udpout:127.0.0.1:14550'"),
 ])
 def test_campaign_on_one_external_vehicle_runs_in_turn(options: dict, message: str) -> None:
     from homing.sitl.campaign import CampaignConfig
