@@ -30,7 +30,7 @@ from homing.deploy.home import build_parser
 from homing.deploy.onboard import main
 from homing.deploy.preflight import checks
 from homing.deploy.replay import replay_log
-from homing.firmware_bridge import LinkConfig, MavlinkLink
+from homing.firmware_bridge import LinkConfig, MavlinkLink, SafetyRefusal
 from homing.sitl.process import SitlProcess, free_port
 from homing.sitl.world import build_world
 
@@ -130,6 +130,18 @@ class Pilot:
             assert time.monotonic() < deadline, "takeoff did not complete"
             time.sleep(0.05)
 
+    def hold(self) -> None:
+        """LOITER after a flight. When homing-onboard arrived it has put the vehicle in LOITER
+        itself, which this link sees as a mode change by someone else and will not undo."""
+        try:
+            self.v.set_mode("LOITER")
+        except SafetyRefusal as e:
+            assert e.code == "pilot_override", e
+            deadline = time.monotonic() + 5
+            while self.v.telemetry().mode != "LOITER":
+                assert time.monotonic() < deadline, f"in {self.v.telemetry().mode}, not LOITER"
+                time.sleep(0.05)
+
 
 def _get(url: str) -> bytes:
     with urllib.request.urlopen(url, timeout=5) as r:
@@ -175,7 +187,7 @@ def flight(sitl, kit, tmp_path_factory, mavlink_tap) -> dict:
                 proc.communicate()
         seen.update(code=proc.returncode, err=err, nvf=tap.of_type("NAMED_VALUE_FLOAT"),
                     texts=[m.text for m in tap.of_type("STATUSTEXT")])
-    pilot.v.set_mode("LOITER")
+    pilot.hold()
     pilot.v.close()
     seen.update(log=log, frames=frames, records=read_log(log))
     return seen
@@ -291,7 +303,7 @@ def view_flight(sitl, kit, tmp_path_factory) -> dict:
             "--log", str(log), "--save-frames", str(frames), "--max-steps", "4",
             "--min-confidence", "0"]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=120)
-    pilot.v.set_mode("LOITER")
+    pilot.hold()
     pilot.v.close()
     return {"log": log, "code": proc.returncode, "err": proc.stderr, "records": read_log(log)}
 
