@@ -44,9 +44,31 @@ def px4_vehicle(tmp: Path) -> Iterator[tuple[SitlProcess, Path]]:
     start = (NEST_ENU[0] - 2.0, NEST_ENU[1] - 1.5)
     with SitlProcess("--autopilot", "px4", world=WORLD, seed=SEED, start=start,
                      camera_size=SIZE, peers=2) as sitl:
+        relax_offboard_loss(sitl.peer_urls[1])
         calib = tmp / "calib.yaml"
         calib.write_bytes(sitl.calib_path.read_bytes())
         yield sitl, untrained_model(calib, tmp / "model.onnx")
+
+
+def relax_offboard_loss(url: str, seconds: float = 5.0) -> None:
+    """COM_OF_LOSS_T (PX4's 1 s) raised for these tests, which are about who selects OFFBOARD
+    and when, not about the loss timer (tests/sitl_vehicle/test_sitl_px4_protocol.py is): on a
+    machine at load 9 homing-onboard's setpoint stream once paused for over a second and the
+    stub returned home, as PX4 would. Set through the pilot's port before the pilot uses it."""
+    link = mavutil.mavlink_connection(url, source_system=254, dialect="ardupilotmega")
+    try:
+        assert link.wait_heartbeat(timeout=30) is not None, "no heartbeat from the PX4 stub"
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            link.mav.param_set_send(link.target_system, link.target_component, b"COM_OF_LOSS_T",
+                                    seconds, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            echo = link.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+            if echo is not None and echo.param_id == "COM_OF_LOSS_T":
+                assert echo.param_value == pytest.approx(seconds)
+                return
+        pytest.fail("the PX4 stub did not confirm COM_OF_LOSS_T")
+    finally:
+        link.close()
 
 
 def onboard(sitl: SitlProcess, model: Path, tmp: Path, *extra: str,
