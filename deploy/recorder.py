@@ -105,12 +105,55 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the nest in local NED metres (default: where recording starts)")
     p.add_argument("--max-frames", type=int, default=0, help="stop after N frames (0: none)")
     p.add_argument("--color", action="store_true", help="keep BGR frames (default gray)")
+    p.add_argument("--learn", type=Path, default=None, metavar="MODEL.onnx",
+                   help="train the network on the views while recording (a low-priority "
+                        "thread) and write MODEL.onnx and MODEL.summary.json after the "
+                        "recording ends (deploy/online_learning.py)")
+    p.add_argument("--learn-int8", action="store_true", help="an int8 model (with --learn)")
+    p.add_argument("--learn-seed", type=int, default=0, help="weights and replay order (0)")
+    p.add_argument("--learn-max-views", type=int, default=150, metavar="N",
+                   help="views the learner keeps at most (150: 270 MB)")
+
+
+def check_learn_args(args: argparse.Namespace) -> None:
+    if args.learn is None:
+        if args.learn_int8:
+            raise UsageError("--learn-int8 needs --learn MODEL.onnx")
+        return
+    if args.learn_max_views < 1:
+        raise UsageError(f"--learn-max-views must be >= 1, got {args.learn_max_views}")
+    if args.learn.is_dir():
+        raise UsageError(f"--learn {args.learn}: is a folder; it names the model file")
+    if not args.learn.parent.is_dir():
+        raise UsageError(f"--learn {args.learn}: no folder {args.learn.parent}")
+    if args.learn.resolve().is_relative_to(args.out.resolve()):
+        raise UsageError(f"--learn {args.learn}: inside the flight folder {args.out}")
+
+
+def start_learner(args: argparse.Namespace, lens: Any, nest: tuple[float, float]) -> Any:
+    """The online learner's thread (None without --learn)."""
+    if args.learn is None:
+        return None
+    import math
+
+    from homing.deploy.online_learning import (
+        LearnerThread,
+        OnlineConfig,
+        OnlineLearner,
+    )
+    from homing.deploy.unwarp import Unwarper
+
+    config = OnlineConfig(max_views=args.learn_max_views, seed=args.learn_seed)
+    learner = OnlineLearner(nest, math.radians(lens.yaw_offset_deg), config)
+    return LearnerThread(learner, Unwarper(lens), lens, args.learn, args.learn_int8,
+                         PROG).start()
 
 
 def run(args: argparse.Namespace) -> int:
     args.decode_reduce = "1"   # record full-size raw frames
     try:
         link_config(args)
+        check_learn_args(args)
         if args.min_spacing_m < 0:
             raise UsageError(f"--min-spacing-m must be >= 0, got {args.min_spacing_m}")
         nest = None if args.nest is None else parse_pair(args.nest, "--nest")
@@ -154,6 +197,25 @@ def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | Non
     except (FlightError, OSError) as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return ExitCode.USAGE
+    learner = start_learner(args, lens, meta.nest_ned_m)
+    code = _record_frames(args, camera, history, writer, stop, learner)
+    if learner is None:
+        return code
+    # the flight is closed and complete; now the learner tops up and writes the model
+    print(f"{PROG}: learning: topping up and writing {args.learn}", file=sys.stderr)
+    summary = learner.finish()
+    if summary is None:
+        return ExitCode.ERROR if code == ExitCode.OK else code
+    print(f"{PROG}: {args.learn}: {summary['views_kept']} views, "
+          f"{summary['steps_in_flight']} steps in flight + {summary['steps_after_landing']} "
+          f"after, train error {summary['train_error_deg_mean']:.2f} deg, "
+          f"{summary['landing_to_model_s']:.1f} s from the end of the recording",
+          file=sys.stderr)
+    return code
+
+
+def _record_frames(args: argparse.Namespace, camera: Any, history: PoseHistory,
+                   writer: FlightWriter, stop: threading.Event, learner: Any) -> int:
     kept = skipped = stale = 0
     last_t: float | None = None
     last_kept: FlightPose | None = None
@@ -179,6 +241,8 @@ def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | Non
             except FlightError as e:  # e.g. the camera's size is not the calibration's
                 print(f"{PROG}: {e}", file=sys.stderr)
                 return ExitCode.USAGE
+            if learner is not None:  # never waits: a busy learner drops the frame
+                learner.offer(frame.image, pose, kept)
             last_kept = pose
             kept += 1
     print(f"{PROG}: {kept} frames in {args.out} ({skipped} skipped, "

@@ -95,6 +95,7 @@ class MissionConfig:
     int8: bool = True
     train_seed: int = 0
     learn_onboard: bool = False            # train with homing-onboard learn (no torch)
+    learn_online: bool = False             # train while recording (homing-onboard record --learn)
     max_steps: int = 100
     camera_size: int = 480
     camera_fps: float = 15.0
@@ -123,6 +124,8 @@ class MissionConfig:
             (self.edge_m >= 0 and math.isfinite(self.edge_m),
              f"--edge-m {self.edge_m}: must be >= 0"),
             (self.preset in ("paper", "fast"), f"--preset {self.preset!r}: paper or fast"),
+            (not (self.learn_online and self.learn_onboard),
+             "--learn-online and --learn-onboard: choose one"),
             (self.max_steps >= 1, f"--max-steps {self.max_steps}: must be >= 1"),
             (self.camera_size >= 64, f"--camera-size {self.camera_size}: must be >= 64 px"),
             (self.camera_fps > 0, f"--camera-fps {self.camera_fps}: must be > 0"),
@@ -465,6 +468,23 @@ def select_views(recorded: Path, waypoints: list[Waypoint], out: Path, meta_extr
             "nest_view_m": round(nest_m, 4)}
 
 
+def model_path(cfg: MissionConfig) -> Path:
+    return cfg.out / "train" / ("model-int8.onnx" if cfg.int8 else "model.onnx")
+
+
+def recorder_args(cfg: MissionConfig, mavlink: str, camera: str, folder: Path) -> list[Any]:
+    """homing-onboard record's arguments; with --learn-online it also trains the model while
+    recording (deploy/online_learning.py), into train/."""
+    args: list[Any] = ["record", "--mavlink", mavlink, "--camera", camera,
+                       "--calib", folder / "calib.yaml", "--out", folder / "recorded",
+                       "--nest", "0,0", "--min-spacing-m", "0.03"]
+    if cfg.learn_online:
+        model_path(cfg).parent.mkdir(parents=True, exist_ok=True)
+        args += ["--learn", model_path(cfg), "--learn-seed", cfg.train_seed,
+                 *(["--learn-int8"] if cfg.int8 else [])]
+    return args
+
+
 def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str, Any]:
     folder = cfg.out / "learning"
     if (folder / "flight" / "poses.csv").exists():
@@ -479,10 +499,9 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
         f"the autopilot at {cfg.autopilot}, its EKF origin at the nest {nest}")
     with start_vehicle(folder, cfg, world, drift="none",
                        conditions=cfg.learning_conditions) as sitl:
-        recorder = ToolProcess("homing-onboard", [
-            "record", "--mavlink", sitl.peer_urls[1], "--camera", sitl.camera_url,
-            "--calib", folder / "calib.yaml", "--out", folder / "recorded", "--nest", "0,0",
-            "--min-spacing-m", "0.03"], folder / "recorder.log")
+        recorder = ToolProcess("homing-onboard", recorder_args(cfg, sitl.peer_urls[1],
+                                                               sitl.camera_url, folder),
+                               folder / "recorder.log")
         try:
             with GcsDriver.connect(sitl.peer_urls[0], timeout_s=30.0) as gcs:
                 # the recorder is its own process: on a loaded machine it started recording
@@ -508,7 +527,8 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
             if recorder.poll() is not None:
                 raise ToolError(f"homing-onboard record stopped early: {recorder.tail()}")
         finally:
-            code = recorder.stop()
+            # with --learn-online the recorder exits once the model is written
+            code = recorder.stop(timeout_s=3600.0 if cfg.learn_online else 10.0)
         truth = truth_info(sitl)
         if code != 0:
             raise ToolError(f"homing-onboard record exited with {code}: {recorder.tail()}")
@@ -537,10 +557,15 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
 
 def stage_train(cfg: MissionConfig, flight: Path, say: Progress) -> Path:
     folder = cfg.out / "train"
-    model = folder / ("model-int8.onnx" if cfg.int8 else "model.onnx")
+    model = model_path(cfg)
     if model.exists():
-        say(f"reusing {model} (delete it to train again)")
+        say(f"reusing {model} (delete it to train again)" if not cfg.learn_online else
+            f"{model}: trained during the learning flight (homing-onboard record --learn)")
         return model
+    if cfg.learn_online:
+        raise ToolError(f"homing-onboard record --learn wrote no {model} (see "
+                        f"{cfg.out / 'learning' / 'recorder.log'}; delete learning/flight to "
+                        "fly again)")
     int8 = ["--int8"] if cfg.int8 else []
     if cfg.learn_onboard:
         # What the companion does with no laptop: train, quantize and export, torch-free.
@@ -750,6 +775,9 @@ def run_mission(cfg: MissionConfig) -> MissionResult:
             memory = (build_memory(flight, cfg.out / "train" / "memory.npz")
                       if cfg.method == "view" else None)
         summary["model"] = str(model)
+        online = model.with_name(model.stem + ".summary.json")  # record --learn's figures
+        if cfg.learn_online and online.exists():
+            summary["online_learning"] = json.loads(online.read_text())
         homing = stage_homing(cfg, world, model, learning, say, times, memory)
         with say.stage_of(STAGES[4], times):
             outcome = mission_outcome(cfg, world, homing)
@@ -878,6 +906,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learn-onboard", action="store_true",
                    help="train with homing-onboard learn (numpy, as on the companion, no "
                         "torch) instead of homing-train and homing-export")
+    p.add_argument("--learn-online", action="store_true",
+                   help="train while the learning flight is recorded (homing-onboard record "
+                        "--learn: a low-priority thread with a replay of the views), and "
+                        "use that model")
     p.add_argument("--pattern-points", type=int, default=None, metavar="N",
                    help="fly only the pattern's first N points (a short flight; default all)")
     p.add_argument("--autopilot", default=None, metavar="URL",
@@ -894,7 +926,7 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         inbound_stop=args.inbound_stop, edge_m=args.edge_m,
         drift=args.drift if args.autopilot is None else "the autopilot's own",
         preset=args.preset, int8=args.int8, train_seed=args.train_seed,
-        learn_onboard=args.learn_onboard, max_steps=args.max_steps,
+        learn_onboard=args.learn_onboard, learn_online=args.learn_online, max_steps=args.max_steps,
         camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
         learning_speed_mps=args.learning_speed, quiet=args.quiet, method=args.method,
