@@ -289,6 +289,39 @@ def write_online_model(learner: OnlineLearner, lens: Any, out: Path, *, int8: bo
                        eval_batch=1)
 
 
+_BLAS_SET_THREADS: Final = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                             "openblas_set_num_threads64_", "openblas_set_num_threads")
+
+
+def limit_blas_threads(n: int = 1) -> int:
+    """Cap the OpenBLAS that numpy loaded at n threads (what OPENBLAS_NUM_THREADS does at
+    start-up, and threadpoolctl, absent from the onboard install, does later). Why: numpy's
+    np.dot runs in OpenBLAS's own worker threads, made at import with the process's priority,
+    which then spin for a while after each product: the learner's lowered priority would not
+    reach them, and they would take both cores from the recorder. The engine's products are
+    matrix-vector ones, as fast on one thread. Returns the libraries capped (0: none found,
+    e.g. not Linux, or another BLAS)."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
+    except OSError:
+        return 0
+    capped = 0
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SET_THREADS:
+            if hasattr(lib, name):
+                getattr(lib, name)(ctypes.c_int(n))
+                capped += 1
+                break
+    return capped
+
+
 def lower_priority(nice: int = NICE) -> bool:
     """Lower the calling thread's own priority (Linux: a thread is a task with its own nice
     value); elsewhere, or if refused, it runs at the process's."""
@@ -305,25 +338,28 @@ def lower_priority(nice: int = NICE) -> bool:
 class LearnerThread:
     """Drives an OnlineLearner beside the recorder.
 
-    `offer(image, pose, frame)` never blocks (a full queue drops the frame for the learner);
-    `finish()` (after the flight is closed) lets the thread take the frames still queued, top
-    up, write the model and the summary, and returns the summary (None if the learner failed:
-    the error is printed; the flight is not touched). Between frames it trains in chunks of
-    `chunk` steps."""
+    `offer(image, pose, frame)` never blocks: a frame the learner would not keep is not
+    queued (`wants`, a few microseconds), and a full queue drops the frame for the learner
+    only. The thread lowers its own priority, caps numpy's BLAS at one thread and trains one
+    step at a time between frames. `finish()` (after the flight is closed and the camera
+    released) stops the thread once it has taken every queued frame, then tops up, writes the
+    model and the summary in the calling thread (at its normal priority: the recording is over)
+    and returns the summary (None if the learner failed: the error is printed; the flight is
+    not touched)."""
 
     def __init__(self, learner: OnlineLearner, unwarp: Callable[[NDArray], NDArray[np.uint8]],
                  lens: Any, out: Path, int8: bool, prog: str, queue_size: int = 8,
-                 chunk: int = 20, nice: int = NICE) -> None:
+                 chunk: int = 2, nice: int = NICE) -> None:
         self.learner, self.unwarp, self.lens, self.out, self.int8 = learner, unwarp, lens, out, int8
         self.prog, self.chunk, self.nice = prog, chunk, nice
         self.queue: queue.Queue[tuple[NDArray, Any, int]] = queue.Queue(queue_size)
-        self.offered = self.queued_drops = self.not_wanted = 0
+        self.offered = self.queued = self.queued_drops = self.not_wanted = 0
         self.steps_in_flight = 0
         self.landed = threading.Event()
         self.t_landed: float | None = None
-        self.summary: dict[str, Any] | None = None
         self.error: BaseException | None = None
         self.niced = False
+        self.blas_capped = 0
         self._thread = threading.Thread(target=self._run, name="online-learner", daemon=True)
 
     def start(self) -> LearnerThread:
@@ -332,17 +368,19 @@ class LearnerThread:
 
     def offer(self, image: NDArray, pose: Any, frame: int) -> None:
         self.offered += 1
+        if not self.learner.wants(pose.north_m, pose.east_m):
+            self.not_wanted += 1
+            return
         try:
             self.queue.put_nowait((image, pose, frame))
+            self.queued += 1
         except queue.Full:
             self.queued_drops += 1
 
     def _take(self, item: tuple[NDArray, Any, int]) -> None:
         image, pose, frame = item
-        if not self.learner.wants(pose.north_m, pose.east_m):
-            self.not_wanted += 1
-            return
-        self.learner.add(self.unwarp(image), pose.north_m, pose.east_m, pose.yaw_rad, frame)
+        if self.learner.wants(pose.north_m, pose.east_m):  # again: views came in meanwhile
+            self.learner.add(self.unwarp(image), pose.north_m, pose.east_m, pose.yaw_rad, frame)
 
     def _drain(self) -> None:
         while True:
@@ -353,6 +391,7 @@ class LearnerThread:
 
     def _run(self) -> None:
         try:
+            self.blas_capped = limit_blas_threads(1)
             self.niced = lower_priority(self.nice)
             while not self.landed.is_set():
                 self._drain()
@@ -364,11 +403,10 @@ class LearnerThread:
                     except queue.Empty:
                         pass
             self._drain()  # frames recorded before the landing are all the learner's
-            self._finish()
         except BaseException as e:  # reported by finish(); the recorder's flight is whole
             self.error = e
 
-    def _finish(self) -> None:
+    def _finish(self) -> dict[str, Any]:
         learner = self.learner
         views_at_landing = len(learner.views)
         t0 = time.perf_counter()
@@ -376,10 +414,12 @@ class LearnerThread:
         t_trained = time.perf_counter()
         summary: dict[str, Any] = {
             "model": str(self.out), "int8": self.int8,
-            "frames_offered": self.offered, "frames_dropped_queue_full": self.queued_drops,
+            "frames_offered": self.offered, "frames_queued": self.queued,
+            "frames_dropped_queue_full": self.queued_drops,
             "frames_not_wanted": self.not_wanted, "views_at_landing": views_at_landing,
             "steps_in_flight": self.steps_in_flight, "steps_after_landing": after,
-            "thread_niced": self.niced, "top_up_s": round(t_trained - t0, 3)}
+            "thread_niced": self.niced, "blas_threads_capped": self.blas_capped,
+            "top_up_s": round(t_trained - t0, 3)}
         line = write_online_model(learner, self.lens, self.out, int8=self.int8,
                                   summary=summary)
         assert self.t_landed is not None
@@ -390,14 +430,17 @@ class LearnerThread:
         summary["train_error_deg_mean"] = float(errors.mean())
         summary["train_error_deg_std"] = float(errors.std())
         write_text_atomically(summary_path(self.out), json.dumps(summary, indent=1) + "\n")
-        self.summary = summary
+        return summary
 
     def finish(self) -> dict[str, Any] | None:
         self.t_landed = time.monotonic()
         self.landed.set()
         self._thread.join()
-        if self.error is not None:
+        try:
+            if self.error is not None:
+                raise self.error
+            return self._finish()
+        except Exception as e:
             print(f"{self.prog}: the online learner failed, no model written: "
-                  f"{type(self.error).__name__}: {self.error}", file=sys.stderr)
+                  f"{type(e).__name__}: {e}", file=sys.stderr)
             return None
-        return self.summary

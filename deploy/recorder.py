@@ -124,10 +124,10 @@ def check_learn_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--learn-max-views must be >= 1, got {args.learn_max_views}")
     if args.learn.is_dir():
         raise UsageError(f"--learn {args.learn}: is a folder; it names the model file")
-    if not args.learn.parent.is_dir():
-        raise UsageError(f"--learn {args.learn}: no folder {args.learn.parent}")
     if args.learn.resolve().is_relative_to(args.out.resolve()):
         raise UsageError(f"--learn {args.learn}: inside the flight folder {args.out}")
+    if not args.learn.parent.is_dir():
+        raise UsageError(f"--learn {args.learn}: no folder {args.learn.parent}")
 
 
 def start_learner(args: argparse.Namespace, lens: Any, nest: tuple[float, float]) -> Any:
@@ -164,22 +164,29 @@ def run(args: argparse.Namespace) -> int:
         camera, _ = camera_for(args, lens, gray=not args.color)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
-    with stop_on_signals() as stop, camera:
-        try:
-            vehicle = connect(args)
-        except Exception as e:
-            print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
-            return ExitCode.ERROR
-        history = PoseHistory(vehicle).start()
-        try:
-            return _record(args, lens, nest, camera, history, vehicle, stop)
-        finally:
-            history.close()
-            vehicle.close()
+    learner: list[Any] = []
+    with stop_on_signals() as stop:
+        with camera:
+            try:
+                vehicle = connect(args)
+            except Exception as e:
+                print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
+                return ExitCode.ERROR
+            history = PoseHistory(vehicle).start()
+            try:
+                code = _record(args, lens, nest, camera, history, vehicle, stop, learner)
+            finally:
+                history.close()
+                vehicle.close()
+        # the flight is closed, the camera and the link released: the learner's turn
+        return finish_learning(args, learner[0], code) if learner else code
 
 
 def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | None,
-            camera: Any, history: PoseHistory, vehicle: Any, stop: threading.Event) -> int:
+            camera: Any, history: PoseHistory, vehicle: Any, stop: threading.Event,
+            learner_out: list[Any]) -> int:
+    """Record until the source ends or a signal; with --learn the learner's thread is started
+    and put in `learner_out` (the caller finishes it once the camera is released)."""
     start = None
     while start is None and not stop.is_set():
         start = history.pose_at(time.monotonic() - 0.1)
@@ -198,10 +205,13 @@ def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | Non
         print(f"{PROG}: {e}", file=sys.stderr)
         return ExitCode.USAGE
     learner = start_learner(args, lens, meta.nest_ned_m)
-    code = _record_frames(args, camera, history, writer, stop, learner)
-    if learner is None:
-        return code
-    # the flight is closed and complete; now the learner tops up and writes the model
+    if learner is not None:
+        learner_out.append(learner)
+    return _record_frames(args, camera, history, writer, stop, learner)
+
+
+def finish_learning(args: argparse.Namespace, learner: Any, code: int) -> int:
+    """After the flight is closed and complete: the learner tops up and writes the model."""
     print(f"{PROG}: learning: topping up and writing {args.learn}", file=sys.stderr)
     summary = learner.finish()
     if summary is None:

@@ -256,3 +256,33 @@ def test_the_training_stage_runs_the_onboard_learner_or_homing_train(
     model = mission.stage_train(cfg, Path("FLIGHT"), lambda _text: None)
     assert calls == expected
     assert model == tmp_path / expected[-1][expected[-1].index("--out") + 1]
+
+
+@pytest.mark.parametrize("int8, model", [(True, "train/model-int8.onnx"),
+                                         (False, "train/model.onnx")])
+def test_learn_online_records_with_learn_and_the_training_stage_uses_that_model(
+        tmp_path: Path, monkeypatch, int8: bool, model: str) -> None:
+    from homing.sitl import mission
+    from homing.sitl.mission_tools import ToolError
+
+    cfg = MissionConfig(out=tmp_path, int8=int8, train_seed=4, learn_online=True, quiet=True)
+    args = [str(a).replace(f"{tmp_path}/", "")
+            for a in mission.recorder_args(cfg, "udpin:M", "http://C", tmp_path / "learning")]
+    assert args[args.index("--learn"):] == ["--learn", model, "--learn-seed", "4",
+                                            *(["--learn-int8"] if int8 else [])]
+    assert (tmp_path / "train").is_dir()   # the recorder writes the model there
+    plain = mission.recorder_args(MissionConfig(out=tmp_path), "udpin:M", "http://C",
+                                  tmp_path / "learning")
+    assert "--learn" not in [str(a) for a in plain]
+    calls: list[object] = []
+    monkeypatch.setattr(mission, "run_tool", lambda *a, **k: calls.append(a))
+    with pytest.raises(ToolError, match="wrote no"):
+        mission.stage_train(cfg, Path("FLIGHT"), lambda _text: None)
+    (tmp_path / model).write_bytes(b"onnx")
+    assert mission.stage_train(cfg, Path("FLIGHT"), lambda _text: None) == tmp_path / model
+    assert calls == []   # neither homing-train nor homing-onboard learn
+
+
+def test_learn_online_and_learn_onboard_exclude_each_other() -> None:
+    with pytest.raises(ValueError, match="--learn-online and --learn-onboard: choose one"):
+        MissionConfig(out=Path("m"), learn_online=True, learn_onboard=True)
