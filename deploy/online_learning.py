@@ -25,10 +25,12 @@ that the model is ready soon after landing instead of an epoch later.
   adapting, and of gaze rolls (a roll of the input is not a roll of conv2's output at stride
   16: 5 columns a degree), which would have to be stored per roll or restricted to multiples of
   16 columns.
-- **After landing** (`OnlineLearner.top_up`): the steps are topped up to at least the paper's
-  budget for the kept views (`steps_per_view` = 360 a view, one epoch's worth), ending with
-  at least one uniform pass over every kept view (shuffled, each view once a pass), so the
-  views that came last are not left at a handful of steps.
+- **After landing** (`OnlineLearner.top_up`): uniform replay gives the views that came last
+  only a few steps (11-18 in the missions of docs/train.md, where the first got 4,700: the
+  outer ring of a spiral is flown last), so first every view is brought up to `steps_per_view`
+  (360, the paper's steps a view) in one shuffled sequence, then the steps are topped up to
+  at least the paper's budget for the kept views (360 a view, one epoch's worth) in shuffled
+  passes over every kept view (each view once a pass), ending with at least one pass.
 
 `OnlineLearner` is the synchronous core (`add` a view, `step(n)`, `top_up()`): seeded and
 deterministic. `LearnerThread` drives it beside the recorder: the recorder hands it frames
@@ -219,8 +221,16 @@ class OnlineLearner:
         return self.config.steps_per_view * len(self.views)
 
     def top_up(self, stop: Callable[[], bool] | None = None) -> int:
-        """After landing: steps up to the budget, at least one whole pass, in shuffled passes
-        over every kept view (each view once a pass); returns the steps taken."""
+        """After landing: first every view that has had fewer than steps_per_view (360) steps
+        gets the difference (one shuffled sequence: uniform replay gives the views that came
+        last only a few steps), then shuffled passes over every kept view (each view once a
+        pass) up to the budget, at least one pass; returns the steps taken."""
+        start = self.steps
+        floor = self.config.steps_per_view
+        fill = np.repeat(np.arange(len(self.views)),
+                         [max(0, floor - v.steps) for v in self.views])
+        for i in self.rng.permutation(fill):
+            self._step_on(self.views[int(i)])
         n = max(self.budget - self.steps, len(self.views))
         done = 0
         while done < n:
@@ -229,7 +239,7 @@ class OnlineLearner:
                 done += 1
             if stop is not None and stop():
                 break
-        return done
+        return self.steps - start
 
     # --- results --------------------------------------------------------------------------
 

@@ -110,19 +110,35 @@ def test_replay_draws_uniformly_from_all_views_so_far_and_cycles_the_rolls() -> 
     assert learner.steps == 3360 and len(learner.losses) == 3360
 
 
-def test_the_top_up_reaches_the_budget_ending_with_a_pass_over_every_view() -> None:
+def test_the_top_up_fills_every_view_to_its_steps_then_passes_over_all() -> None:
     learner = _learner(max_views=4, steps_per_view=50, seed=1)
     calls = _Calls(learner)
     for i, pano in enumerate(_panos(4)):
         learner.add(pano, 1.0 + i, 0.0, 0.0, i)
-        learner.step(10)
-    assert learner.budget == 200 and learner.steps == 40
-    assert learner.top_up() == 160 and learner.steps == 200
-    top = [slot for slot, _ in calls.calls[40:]]
-    for k in range(0, 160, 4):  # shuffled passes: each view once in every 4 steps
-        assert sorted(top[k:k + 4]) == [0, 1, 2, 3]
-    assert learner.top_up() == 4  # over the budget already: still one whole pass
+        learner.step(10 + 30 * (i == 0))   # view 0 gets 40 + its share of 3 x 10
+    before = learner.steps_per_kept_view()
+    assert learner.budget == 200 and learner.steps == 70 and before[0] >= 40
+    fill = sum(50 - s for s in before if s < 50)
+    taken = learner.top_up()
+    after = learner.steps_per_kept_view()
+    assert min(after) >= 50 and learner.steps >= learner.budget
+    assert taken == fill + max(200 - (70 + fill), 4) and taken == learner.steps - 70
+    assert sorted(slot for slot, _ in calls.calls[-4:]) == [0, 1, 2, 3]  # a last whole pass
+    assert learner.top_up() == 4  # nothing to fill, over the budget: still one whole pass
     assert sorted(slot for slot, _ in calls.calls[-4:]) == [0, 1, 2, 3]
+
+
+def test_top_up_passes_reach_the_budget() -> None:
+    learner = _learner(max_views=4, steps_per_view=50, seed=1)
+    calls = _Calls(learner)
+    for i, pano in enumerate(_panos(4)):
+        learner.add(pano, 1.0 + i, 0.0, 0.0, i)
+    learner.views[0].steps = learner.views[1].steps = 100  # as if trained (bookkeeping only)
+    # views 2 and 3 are filled to 50 (100 steps), then 25 passes reach the budget of 200
+    assert learner.top_up() == 200 and learner.steps == 200
+    assert sorted(Counter(slot for slot, _ in calls.calls[:100]).items()) == [(2, 50), (3, 50)]
+    top = [slot for slot, _ in calls.calls[100:]]
+    assert all(sorted(top[k:k + 4]) == [0, 1, 2, 3] for k in range(0, 100, 4))
 
 
 def test_the_model_is_written_and_the_engine_opens_it(tmp_path: Path) -> None:
