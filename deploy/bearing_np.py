@@ -490,3 +490,36 @@ def forward_panoramas(state: Mapping[str, NDArray], panoramas: NDArray[np.uint8]
         a2 = np.tanh(_conv(a1, w["conv2.weight"], w["conv2.bias"]))
         out[i] = np.tanh(w["fc1.weight"] @ a2.reshape(-1) + w["fc1.bias"])
     return out
+
+
+_BLAS_SET_THREADS: Final = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                             "openblas_set_num_threads64_", "openblas_set_num_threads")
+
+
+def limit_blas_threads(n: int = 1) -> int:
+    """Cap the OpenBLAS that numpy loaded at n threads (what OPENBLAS_NUM_THREADS does at
+    start-up, and threadpoolctl, absent from the onboard install, does later). Why: numpy's
+    np.dot runs in OpenBLAS's own worker threads, made at import with the process's priority,
+    which then spin for a while after each product: the learner's lowered priority would not
+    reach them, and they would take both cores from the recorder. The engine's products are
+    matrix-vector ones, as fast on one thread. Returns the libraries capped (0: none found,
+    e.g. not Linux, or another BLAS)."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
+    except OSError:
+        return 0
+    capped = 0
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SET_THREADS:
+            if hasattr(lib, name):
+                getattr(lib, name)(ctypes.c_int(n))
+                capped += 1
+                break
+    return capped

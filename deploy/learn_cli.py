@@ -27,6 +27,7 @@ from typing import Any, Final
 import numpy as np
 
 from homing.deploy import conventions as cv
+from homing.deploy.bearing_np import limit_blas_threads
 from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, DatasetError, PanoramaDataset
 from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.cli import ExitCode, UsageError, stop_on_signals
@@ -188,6 +189,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
     if args.nice:
         os.nice(args.nice)
+    # the engine's products are matrix-vector ones: OpenBLAS's spinning workers only take the
+    # other core (as OPENBLAS_NUM_THREADS=1 would, which was set for the measurements)
+    limit_blas_threads(1)
     link = _connect(args) if args.mavlink else None
     total = total_samples(len(dataset), config.num_epochs, config.max_samples)
     report = GroundReport(link, total)

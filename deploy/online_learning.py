@@ -56,7 +56,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
-from homing.deploy.bearing_np import Adam, Engine, PatchBank, State, init_state
+from homing.deploy.bearing_np import (
+    Adam,
+    Engine,
+    PatchBank,
+    State,
+    init_state,
+    limit_blas_threads,
+)
 from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.formats.text import write_text_atomically
 from homing.deploy.learning import PRESETS
@@ -297,39 +304,6 @@ def write_online_model(learner: OnlineLearner, lens: Any, out: Path, *, int8: bo
                        forward=lambda views: forward_panoramas(learner.state, views),
                        reference_name=REFERENCE_NAME, int8=int8, seed=learner.config.seed,
                        eval_batch=1)
-
-
-_BLAS_SET_THREADS: Final = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                             "openblas_set_num_threads64_", "openblas_set_num_threads")
-
-
-def limit_blas_threads(n: int = 1) -> int:
-    """Cap the OpenBLAS that numpy loaded at n threads (what OPENBLAS_NUM_THREADS does at
-    start-up, and threadpoolctl, absent from the onboard install, does later). Why: numpy's
-    np.dot runs in OpenBLAS's own worker threads, made at import with the process's priority,
-    which then spin for a while after each product: the learner's lowered priority would not
-    reach them, and they would take both cores from the recorder. The engine's products are
-    matrix-vector ones, as fast on one thread. Returns the libraries capped (0: none found,
-    e.g. not Linux, or another BLAS)."""
-    import ctypes
-
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            paths = {line.split()[-1] for line in f if "openblas" in line.lower()}
-    except OSError:
-        return 0
-    capped = 0
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SET_THREADS:
-            if hasattr(lib, name):
-                getattr(lib, name)(ctypes.c_int(n))
-                capped += 1
-                break
-    return capped
 
 
 def lower_priority(nice: int = NICE) -> bool:
