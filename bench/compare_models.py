@@ -21,6 +21,7 @@ from homing.deploy import conventions as cv
 from homing.deploy.dataset import GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.engine import InferenceEngine
 from homing.deploy.formats.learning_flight import read_flight
+from homing.deploy.learning import angular_errors_deg
 from homing.deploy.lens import LensModel
 
 
@@ -31,8 +32,7 @@ def errors_deg(model: Path, dataset: PanoramaDataset, lens: LensModel) -> np.nda
         views = np.stack([cv.roll_gaze(dataset.panoramas[loc], k)
                           for k in range(GAZES_PER_LOCATION)])
         out[loc * GAZES_PER_LOCATION:(loc + 1) * GAZES_PER_LOCATION] = engine.outputs(views)
-    return np.asarray(cv.angular_error_deg(cv.predicted_angle(out)[0],
-                                           dataset.true_angles_rad()))
+    return angular_errors_deg(out, dataset)
 
 
 def main(argv: list[str]) -> int:

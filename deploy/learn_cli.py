@@ -26,8 +26,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from homing.deploy import conventions as cv
-from homing.deploy.bearing_np import limit_blas_threads
+from homing.deploy.bearing_np import PatchBank, limit_blas_threads
 from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, DatasetError, PanoramaDataset
 from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.cli import ExitCode, UsageError, stop_on_signals
@@ -40,6 +39,7 @@ from homing.deploy.learning import (
     LearnConfig,
     LearnError,
     LearnResult,
+    angular_errors_deg,
     learn,
     loss_csv,
     predict_all,
@@ -142,8 +142,7 @@ def check_paths(args: argparse.Namespace, work: Path) -> None:
 def training_summary(args: argparse.Namespace, config: LearnConfig, dataset: PanoramaDataset,
                      result: LearnResult, outputs: np.ndarray, flight: Any) -> dict[str, Any]:
     """The run's figures, as homing-train's summary.json names them."""
-    errors = np.asarray(cv.angular_error_deg(cv.predicted_angle(outputs)[0],
-                                             dataset.true_angles_rad()))
+    errors = angular_errors_deg(outputs, dataset)
     tail = result.step_losses[-max(1, len(result.step_losses) // 100):]
     return {
         "flight": str(args.flight.resolve()),
@@ -197,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
     report = GroundReport(link, total)
     work.mkdir(parents=True, exist_ok=True)
     resuming = (work / CHECKPOINT).exists()
+    bank = PatchBank(dataset.panoramas)  # one layout for the training and the training error
     report.text(f"{'resuming' if resuming else 'training'} {config.preset.name}, "
                 f"{total} samples of {dataset.num_locations} views")
     try:
@@ -209,14 +209,16 @@ def run(args: argparse.Namespace) -> int:
                 shown[0] = done
                 report.update(done, loss)
 
-            result = learn(dataset, config, work, progress=on_step, stop=stop.is_set)
+            result = learn(dataset, config, work, progress=on_step, stop=stop.is_set,
+                           bank=bank)
         if result.progress.seen < total:
             report.text(f"stopped at {result.progress.seen}/{total}; run again to resume",
                         "WARNING")
             print(f"{PROG}: stopped at {result.progress.seen}/{total} samples; the same "
                   f"command resumes from {work / CHECKPOINT}", file=sys.stderr)
             return ExitCode.NOT_HOME
-        outputs = predict_all(result.state, dataset)
+        outputs = predict_all(result.state, dataset, bank=bank)
+        del bank  # 143 MB, before the export's evaluation
         summary = training_summary(args, config, dataset, result, outputs, flight)
         write_text_atomically(work / "loss.csv", loss_csv(result.step_losses, result.step_lrs,
                                                           result.progress.seen,

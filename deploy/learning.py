@@ -27,6 +27,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
+from homing.deploy import conventions as cv
 from homing.deploy.bearing_np import Adam, Engine, PatchBank, State, check_state, init_state
 from homing.deploy.dataset import PanoramaDataset
 
@@ -198,11 +199,12 @@ def step_count(per_epoch: int, total: int, batch: int) -> int:
 
 def learn(dataset: PanoramaDataset, config: LearnConfig, work: Path | None = None,
           progress: Callable[[int, float], None] | None = None,
-          stop: Callable[[], bool] | None = None) -> LearnResult:
+          stop: Callable[[], bool] | None = None, bank: PatchBank | None = None) -> LearnResult:
     """Train a fresh BearingNet (or resume the run checkpointed in `work`).
 
     `progress(samples_done, loss)` is called after every step; `stop()` is polled after every
-    step and ends the session early at a checkpoint (the run resumes later)."""
+    step and ends the session early at a checkpoint (the run resumes later). `bank`: the
+    dataset's PatchBank, when the caller keeps it for predict_all (143 MB, built once)."""
     config.check()
     preset = config.preset
     batch = preset.batch_size
@@ -216,19 +218,18 @@ def learn(dataset: PanoramaDataset, config: LearnConfig, work: Path | None = Non
         return Adam(s, lr=preset.lr)
 
     if path is not None and path.exists():
-        state, adam, plateau, state_progress, losses, lrs = load_checkpoint(path, key, new_adam)
+        state, adam, plateau, run, losses, lrs = load_checkpoint(path, key, new_adam)
     else:
         state = init_state(config.seed)
         adam = new_adam(state)
         plateau = Plateau(preset.plateau_factor, preset.plateau_patience)
-        state_progress = Progress(lr=preset.lr)
+        run = Progress(lr=preset.lr)
         losses, lrs = np.zeros(steps, np.float32), np.zeros(steps, np.float64)
-    run = state_progress
     resumed_from = run.seen
     adam.lr = run.lr
-    engine = Engine(state, PatchBank(dataset.panoramas), batch)
+    engine = Engine(state, bank if bank is not None else PatchBank(dataset.panoramas), batch)
     labels = dataset.labels
-    step = step_count(per_epoch, run.seen, batch) if run.seen else 0
+    step = step_count(per_epoch, run.seen, batch)
     last_saved = run.seen
     t0 = time.perf_counter() - run.time_s
     while run.seen < total:
@@ -266,16 +267,28 @@ def learn(dataset: PanoramaDataset, config: LearnConfig, work: Path | None = Non
     return LearnResult(state, losses, lrs, run, resumed_from)
 
 
-def predict_all(state: State, dataset: PanoramaDataset, batch_size: int = 32
-                ) -> NDArray[np.float32]:
+def predict_all(state: State, dataset: PanoramaDataset, batch_size: int = 32,
+                bank: PatchBank | None = None) -> NDArray[np.float32]:
     """Network outputs (n, 2) for every sample of the dataset."""
-    engine = Engine(state, PatchBank(dataset.panoramas), batch_size)
+    engine = Engine(state, bank if bank is not None else PatchBank(dataset.panoramas),
+                    batch_size)
     locations, rolls = dataset.location_and_roll(np.arange(len(dataset)))
     out = np.empty((len(dataset), 2), dtype=np.float32)
     for start in range(0, len(dataset), batch_size):
         sl = slice(start, start + batch_size)
         out[sl] = engine.predict(locations[sl], rolls[sl])
     return out
+
+
+def angular_errors_deg(outputs: NDArray, dataset: PanoramaDataset,
+                       indices: NDArray | None = None) -> NDArray[np.float64]:
+    """|wrap(predicted - true)| in degrees against the noise-free labels, per sample (all of
+    the dataset's, or `indices`): the training error of both trainers."""
+    true = dataset.true_angles_rad()
+    if indices is not None:
+        true = true[np.asarray(indices)]
+    predicted, _ = cv.predicted_angle(outputs)
+    return np.asarray(cv.angular_error_deg(predicted, true))
 
 
 def loss_csv(losses: NDArray[np.float32], lrs: NDArray[np.float64], samples: int, batch: int,

@@ -66,7 +66,7 @@ from homing.deploy.bearing_np import (
 )
 from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.formats.text import write_text_atomically
-from homing.deploy.learning import PRESETS
+from homing.deploy.learning import PRESETS, angular_errors_deg, predict_all
 
 PAPER: Final = PRESETS["paper"]
 REFERENCE_NAME: Final = "numpy (homing-onboard record --learn)"
@@ -268,11 +268,7 @@ class OnlineLearner:
 
 def train_error_deg(state: State, dataset: PanoramaDataset) -> NDArray[np.float64]:
     """Angular error (degrees) of every (location, roll) of the dataset."""
-    from homing.deploy.learning import predict_all
-
-    outputs = predict_all(state, dataset)
-    return np.asarray(cv.angular_error_deg(cv.predicted_angle(outputs)[0],
-                                           dataset.true_angles_rad()))
+    return angular_errors_deg(predict_all(state, dataset), dataset)
 
 
 def summary_path(model: Path) -> Path:

@@ -45,6 +45,7 @@ from homing.deploy.formats.text import write_atomically
 from homing.deploy.learning import (
     PRESETS,
     Preset,
+    angular_errors_deg,
     epoch_order,
     loss_csv,
     step_count,
@@ -339,17 +340,6 @@ def predict_samples(model: BearingNet, dataset: PanoramaDataset,
         sl = slice(start, start + batch_size)
         out[sl] = engine.predict(locations[sl], rolls[sl]).numpy()
     return out
-
-
-def angular_errors_deg(outputs: NDArray, dataset: PanoramaDataset,
-                       indices: NDArray | None = None) -> NDArray[np.float64]:
-    """|wrap(predicted - true)| in degrees against the noise-free labels."""
-    true = dataset.true_angles_rad()
-    if indices is not None:
-        true = true[np.asarray(indices)]
-    predicted, _ = cv.predicted_angle(outputs)
-    return np.asarray(cv.angular_error_deg(predicted, true))
-
 
 
 # --- a run folder ---------------------------------------------------------------------------
