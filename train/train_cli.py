@@ -34,6 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="torch threads (default 1: fastest for this tiny network)")
     p.add_argument("--engine", choices=ENGINES, default="patches",
                    help="patches (default, fast) or autograd (the plain reference loop)")
+    p.add_argument("--augment", default=None, metavar="SPEC",
+                   help="train on altered copies too: field, light, or key=value,... of "
+                        "brightness, contrast, gamma, noise, tilt (deg), copies (docs/train.md;"
+                        " default: none, the paper's recipe)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -43,13 +47,20 @@ def run(args: argparse.Namespace) -> int:
     from homing.deploy.formats.calib import CalibrationError
     from homing.deploy.formats.learning_flight import FlightError
     from homing.deploy.unwarp import FrameError
+    from homing.train.augment import AugmentError, parse_augment
     from homing.train.training import RunError, TrainError, train_run
 
+    try:
+        augment = None if args.augment is None else parse_augment(args.augment)
+    except AugmentError as e:
+        print(f"homing-train: {e}", file=sys.stderr)
+        return ExitCode.USAGE
     try:
         summary = train_run(args.flight, args.out, preset=args.preset, seed=args.seed,
                             label_noise_deg=args.label_noise_deg, epochs=args.epochs,
                             exclude_radius_m=args.exclude_radius, threads=args.threads,
-                            engine=args.engine, force=args.force, progress=not args.quiet)
+                            engine=args.engine, force=args.force, progress=not args.quiet,
+                            augment=augment)
     except (FlightError, DatasetError, TrainError, RunError, CalibrationError, FrameError,
             OSError) as e:
         print(f"homing-train: {e}", file=sys.stderr)

@@ -27,7 +27,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -51,6 +51,7 @@ from homing.deploy.learning import (
     step_count,
     total_samples,
 )
+from homing.train.augment import Augment, augmented_dataset
 from homing.train.model import FEATURE_SHAPE, BearingNet
 
 ENGINES: Final = ("patches", "autograd")
@@ -363,10 +364,11 @@ def north_rolls(dataset: PanoramaDataset) -> NDArray[np.int64]:
 def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int = 0,
               label_noise_deg: float = 0.0, epochs: float | None = None,
               exclude_radius_m: float = DEFAULT_EXCLUDE_RADIUS_M, threads: int = 1,
-              engine: str = "patches", force: bool = False, progress: bool = True
-              ) -> dict[str, Any]:
+              engine: str = "patches", force: bool = False, progress: bool = True,
+              augment: Augment | None = None) -> dict[str, Any]:
     """`homing-train`: flight folder -> run folder (model.pt, calib.yaml, loss.csv,
-    summary.json); returns the summary."""
+    summary.json); returns the summary. `augment`: train on altered copies too (as many
+    steps; the training error is the recorded views')."""
     t_start = time.perf_counter()
     if preset not in PRESETS:
         raise TrainError(f"preset {preset!r} is not one of {', '.join(sorted(PRESETS))}")
@@ -382,9 +384,13 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
         print(f"homing-train: warning: {w}", file=sys.stderr)
     dataset = PanoramaDataset.from_flight(flight, label_noise_deg=label_noise_deg,
                                           exclude_radius_m=exclude_radius_m, seed=seed)
-    total = config.total_samples(len(dataset))
+    train_set, passes = dataset, config.num_epochs  # passes over the recorded samples
+    if augment is not None:
+        train_set = augmented_dataset(dataset, augment, flight.meta.lens, seed)
+        config = replace(config, epochs=config.num_epochs / augment.copies)
+    total = config.total_samples(len(train_set))
     with Progress(total, "homing-train", unit="samples", enabled=progress) as bar:
-        result = train(dataset, config, progress=bar.update)
+        result = train(train_set, config, progress=bar.update)
     with torch_settings(threads):
         outputs = predict_samples(result.model, dataset)
     errors = angular_errors_deg(outputs, dataset)
@@ -402,8 +408,9 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
         "engine": engine,
         "batch_size": config.preset.batch_size,
         "lr": config.preset.lr,
-        "epochs": config.num_epochs,
+        "epochs": passes,
         "label_noise_deg": label_noise_deg,
+        "augment": None if augment is None else augment.to_dict(),
         "exclude_radius_m": exclude_radius_m,
         "locations": dataset.num_locations,
         "excluded_locations": dataset.excluded_ids.tolist(),
