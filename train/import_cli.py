@@ -20,7 +20,8 @@ PROG = "homing-train import"
 DESCRIPTION = ("Import outside data as a learning-flight folder that homing-train reads: a folder "
                "of raw images with a positions CSV (file,north_m,east_m[,yaw_deg][,down_m]"
                "[,t_s]; local NED metres, yaw clockwise from north in degrees), or a video with "
-               "the autopilot's telemetry log (LOCAL_POSITION_NED and ATTITUDE of a .tlog).")
+               "the autopilot's log (LOCAL_POSITION_NED and ATTITUDE of a .tlog, or XKF1 and ATT "
+               "of an ArduPilot DataFlash .bin).")
 DEFAULT_EVERY_M = 0.1
 
 
@@ -33,8 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         help="file,north_m,east_m[,yaw_deg][,down_m][,t_s] per frame")
     video = p.add_argument_group("a video and a telemetry log")
     video.add_argument("--video", type=Path, help="the raw camera video")
-    video.add_argument("--log", type=Path, metavar="TLOG",
-                       help="the autopilot's telemetry log (.tlog) of the same flight")
+    video.add_argument("--log", type=Path, metavar="LOG",
+                       help="the autopilot's log of the same flight: a telemetry log (.tlog) "
+                            "or a DataFlash log (.bin)")
     video.add_argument("--sync-offset", type=float, metavar="S",
                        help="the autopilot's boot clock (s, time_boot_ms / 1000) at the video's "
                             "t = 0: t_log = t_video + S")
@@ -65,7 +67,7 @@ def source_of(args: argparse.Namespace) -> str:
                 raise UsageError(f"{' and '.join(missing)} missing: the {name} source needs "
                                  f"{' and '.join(group)}")
             return name
-    raise UsageError("give a source: --images DIR --positions CSV, or --video V --log TLOG")
+    raise UsageError("give a source: --images DIR --positions CSV, or --video V --log LOG")
 
 
 def run(args: argparse.Namespace) -> int:

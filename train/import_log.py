@@ -3,7 +3,10 @@
 
 Positions come from the log's LOCAL_POSITION_NED (local NED metres from the EKF origin), yaw
 from ATTITUDE, both on the autopilot's boot clock (`time_boot_ms`), read with pymavlink's
-mavutil reader. A video frame's time is its presentation time in the file (OpenCV's
+mavutil reader. An ArduPilot DataFlash log (`.bin`, the autopilot's own SD-card log) gives the
+same on the same clock (`TimeUS`): positions from the EKF's XKF1 of core 0 (EKF3; NKF1 of
+EKF2 in older logs), fields PN, PE, PD in metres from the EKF origin, and yaw from ATT.Yaw
+(degrees, 0-360). A video frame's time is its presentation time in the file (OpenCV's
 CAP_PROP_POS_MSEC, or index / fps where the container gives none); `--sync-offset S` says where
 the video starts on the boot clock:
 
@@ -27,6 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from homing.deploy import conventions as cv
 from homing.deploy.formats.learning_flight import FlightMeta, FlightPose, FlightWriter
 from homing.deploy.formats.progress import Progress
 from homing.deploy.lens import LensModel
@@ -37,6 +41,10 @@ from homing.train.importer import FlightImportError, write_flight_atomically
 POSITION: Final = "LOCAL_POSITION_NED"
 ATTITUDE: Final = "ATTITUDE"
 SOURCE: Final = "tlog-local-position"  # poses.csv's source: LOCAL_POSITION_NED + ATTITUDE
+BIN_SOURCE: Final = "bin-ekf-position"  # a DataFlash log's XKF1/NKF1 + ATT
+BIN_POSITIONS: Final = ("XKF1", "NKF1")  # EKF3, EKF2: PN, PE, PD from the EKF origin
+BIN_ATTITUDE: Final = "ATT"
+DF_HEADER: Final = b"\xa3\x95"  # every DataFlash record starts with it
 REBOOT_JUMP_S: Final = 1.0  # the boot clock going back further than this: the autopilot rebooted
 
 
@@ -61,6 +69,7 @@ class PoseLog:
     positions: tuple[Sample, ...]
     yaws: tuple[Sample, ...]
     dropped: int = 0     # repeated or out-of-order messages, and non-finite values
+    source: str = SOURCE  # poses.csv's source column
     position_times: tuple[float, ...] = field(init=False, repr=False)
     yaw_times: tuple[float, ...] = field(init=False, repr=False)
 
@@ -74,13 +83,13 @@ class PoseLog:
         yaw = interpolate(self.yaws, t_s, MAX_GAP_S, angle_index=0, times=self.yaw_times)
         if pos is None or yaw is None:
             return None
-        return FlightPose(t_s, pos[0], pos[1], pos[2], yaw[0], SOURCE)
+        return FlightPose(t_s, pos[0], pos[1], pos[2], yaw[0], self.source)
 
     def span_s(self) -> tuple[float, float]:
         return self.positions[0].t_s, self.positions[-1].t_s
 
 
-def pose_log(messages: Iterable[LogMessage], name: str) -> PoseLog:
+def pose_log(messages: Iterable[LogMessage], name: str, source: str = SOURCE) -> PoseLog:
     """The series from messages in log order; refuses a log without positions or yaw, and one
     whose boot clock restarts (two flights or a reboot: split the log first)."""
     series: dict[str, list[Sample]] = {POSITION: [], ATTITUDE: []}
@@ -100,7 +109,7 @@ def pose_log(messages: Iterable[LogMessage], name: str) -> PoseLog:
             raise FlightImportError(f"{name}: {len(found)} {kind} message(s); the import needs "
                                     f"positions (LOCAL_POSITION_NED) and yaw (ATTITUDE) over the "
                                     f"flight")
-    return PoseLog(name, tuple(series[POSITION]), tuple(series[ATTITUDE]), dropped)
+    return PoseLog(name, tuple(series[POSITION]), tuple(series[ATTITUDE]), dropped, source)
 
 
 def tlog_messages(path: Path) -> Iterator[LogMessage]:
@@ -118,13 +127,43 @@ def tlog_messages(path: Path) -> Iterator[LogMessage]:
         log.close()
 
 
+def bin_messages(path: Path) -> Iterator[LogMessage]:
+    """XKF1 (or NKF1) of EKF core 0 and ATT of a DataFlash log, via pymavlink's DFReader. One
+    position series only: a log holding both EKF3's XKF1 and EKF2's NKF1 gives XKF1."""
+    from pymavlink import DFReader
+
+    with path.open("rb") as f:  # DFReader would print a line per byte of a file that is not
+        if f.read(2) != DF_HEADER:
+            raise FlightImportError(f"{path}: not a DataFlash log (no 0xA3 0x95 record header "
+                                    f"at its start)")
+    log = DFReader.DFReader_binary(str(path), zero_time_base=False)
+    try:
+        kinds = set(log.name_to_id)
+        position = next((k for k in BIN_POSITIONS if k in kinds), None)
+        if position is None:
+            raise FlightImportError(f"{path}: no XKF1 or NKF1 (EKF position) messages in the "
+                                    f"log's formats")
+        while (m := log.recv_match(type=[position, BIN_ATTITUDE])) is not None:
+            t_s = m.TimeUS / 1e6
+            if m.get_type() == BIN_ATTITUDE:
+                yield LogMessage(ATTITUDE, t_s, (float(cv.wrap_angle(math.radians(m.Yaw))),))
+            elif getattr(m, "C", 0) == 0:  # the primary core's solution (older logs: no C)
+                yield LogMessage(POSITION, t_s, (m.PN, m.PE, m.PD))
+    finally:
+        log.close()
+
+
 def read_log(path: Path) -> PoseLog:
+    """A telemetry log (.tlog) or a DataFlash log (.bin)."""
     if not path.is_file():
         raise FlightImportError(f"{path}: no such log file (--log)")
-    if path.suffix.lower() != ".tlog":
-        raise FlightImportError(f"{path}: only telemetry logs (.tlog) are read so far; a "
-                                f"DataFlash .bin log is not supported yet")
-    return pose_log(tlog_messages(path), str(path))
+    suffix = path.suffix.lower()
+    if suffix == ".tlog":
+        return pose_log(tlog_messages(path), str(path))
+    if suffix == ".bin":
+        return pose_log(bin_messages(path), str(path), BIN_SOURCE)
+    raise FlightImportError(f"{path}: --log takes a telemetry log (.tlog) or an ArduPilot "
+                            f"DataFlash log (.bin), not {suffix or 'a file without a suffix'}")
 
 
 # --- the video ------------------------------------------------------------------------------

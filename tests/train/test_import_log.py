@@ -22,12 +22,14 @@ from homing.deploy.lens import LensModel
 from homing.train.cli import train_main
 from homing.train.import_log import (
     ATTITUDE,
+    BIN_SOURCE,
     POSITION,
     SOURCE,
     FlightImportError,
     LogMessage,
     frame_time_s,
     pose_log,
+    read_log,
 )
 
 LENS = LensModel(160, 120, 79.5, 59.5, 20.0, 55.0)
@@ -166,15 +168,89 @@ def test_frames_of_another_size_and_missing_options(
     assert train_main(["import", "--video", str(video), "--log", str(tlog), "--images",
                        str(tmp_path), "--calib", str(other), "--out", str(tmp_path / "f")]) == 2
     assert "give one source" in capsys.readouterr().err
-    bin_log = tmp_path / "flight.bin"
-    bin_log.write_bytes(b"\0" * 16)
-    assert train_main(["import", "--video", str(video), "--log", str(bin_log), "--sync-offset",
+    ulog = tmp_path / "flight.ulg"
+    ulog.write_bytes(b"ULog")
+    assert train_main(["import", "--video", str(video), "--log", str(ulog), "--sync-offset",
                        "0", "--calib", str(other), "--out", str(tmp_path / "f")]) == 2
-    assert "DataFlash .bin log is not supported yet" in capsys.readouterr().err
+    assert "flight.ulg: --log takes a telemetry log (.tlog) or an ArduPilot DataFlash log " \
+        "(.bin), not .ulg" in capsys.readouterr().err
     assert run_import((tmp_path / "none.mp4", tlog, other), tmp_path / "f", "--sync-offset",
                       "99") == 2
     assert "none.mp4: no such video file (--video)" in capsys.readouterr().err
     assert not (tmp_path / "f").exists()
+
+
+# --- an ArduPilot DataFlash log (.bin) -------------------------------------------------------
+
+
+def df_record(type_id: int, fmt: str, *values: object) -> bytes:
+    return struct.pack("<BBB", 0xA3, 0x95, type_id) + struct.pack("<" + fmt, *values)
+
+
+def df_format(type_id: int, name: str, fmt: str, columns: str, struct_fmt: str) -> bytes:
+    length = 3 + struct.calcsize("<" + struct_fmt)
+    return df_record(0x80, "BB4s16s64s", type_id, length, name.encode(), fmt.encode(),
+                     columns.encode())
+
+
+def bin_bytes() -> bytes:
+    """A DataFlash log as ArduCopter writes one: FMT records, then XKF1 of two EKF cores at
+    20 Hz (core 1 is off by 3 m: the importer must take core 0's) and ATT at 25 Hz, with
+    roll/pitch/yaw in centidegrees (format c/C) and yaw in 0..360."""
+    xkf1 = "<QBhhHfffffff"
+    att = "<QhhhhHH"
+    out = [df_format(0x80, "FMT", "BBnNZ", "Type,Length,Name,Format,Columns", "BB4s16s64s"),
+           df_format(160, "XKF1", "QBccCfffffff", "TimeUS,C,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD",
+                     xkf1[1:]),
+           df_format(161, "ATT", "QccccCC", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw",
+                     att[1:])]
+    records = []
+    for k in range(201):
+        t = LOG_START_S + 0.05 * k
+        n, e, d, yaw = truth(t)
+        for core, bias in ((1, 3.0), (0, 0.0)):  # core 1 first: a repeat time is dropped
+            records.append((t, df_record(160, xkf1[1:], round(t * 1e6), core, 0, 0, 0, 0.5, 0.0,
+                                         0.0, 0.0, n + bias, e, d)))
+    for k in range(276):
+        t = 99.5 + 0.04 * k
+        yaw_cd = round(math.degrees(truth(t)[3]) % 360.0 * 100) % 36000
+        records.append((t, df_record(161, att[1:], round(t * 1e6), 0, 0, 0, 0, 0, yaw_cd)))
+    records.sort(key=lambda r: r[0])
+    return b"".join(out) + b"".join(r for _, r in records)
+
+
+def test_a_dataflash_log_gives_the_same_poses(
+        recording: tuple[Path, Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    video, _, calib = recording
+    log = tmp_path / "00000042.BIN"
+    log.write_bytes(bin_bytes())
+    out = tmp_path / "flight"
+    assert run_import((video, log, calib), out, "--sync-offset", str(SYNC_S), "--every-m",
+                      "0") == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 101
+    flight = read_flight(out)
+    worst_m, worst_yaw = 0.0, 0.0
+    for i, pose in enumerate(flight.poses):
+        t = read_index(flight.frame(i)) / FPS + SYNC_S
+        assert pose.t_s == pytest.approx(t, abs=1e-6) and pose.source == BIN_SOURCE
+        n, e, d, yaw = truth(t)
+        worst_m = max(worst_m, math.dist((pose.north_m, pose.east_m, pose.down_m), (n, e, d)))
+        worst_yaw = max(worst_yaw, abs(math.remainder(pose.yaw_rad - yaw, 2 * math.pi)))
+    assert worst_m < 1e-3                  # core 0's positions, not core 1's 3 m off
+    assert worst_yaw < math.radians(0.02)  # centidegree yaw, wrapped from 0..360
+    assert flight.meta.vehicle["log"] == str(log.resolve())
+
+
+def test_a_dataflash_log_without_ekf_positions_or_not_a_log(tmp_path: Path) -> None:
+    only_att = tmp_path / "att.bin"
+    only_att.write_bytes(bin_bytes().replace(b"XKF1", b"XKQ1"))
+    with pytest.raises(FlightImportError, match="att.bin: no XKF1 or NKF1"):
+        read_log(only_att)
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(b"\x01\x02" * 40)
+    with pytest.raises(FlightImportError, match=r"junk.bin: not a DataFlash log \(no 0xA3 0x95"):
+        read_log(junk)
 
 
 # --- the log parser (pure) ------------------------------------------------------------------
