@@ -37,9 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     video.add_argument("--log", type=Path, metavar="LOG",
                        help="the autopilot's log of the same flight: a telemetry log (.tlog) "
                             "or a DataFlash log (.bin)")
-    video.add_argument("--sync-offset", type=float, metavar="S",
+    video.add_argument("--sync-offset", metavar="S|auto",
                        help="the autopilot's boot clock (s, time_boot_ms / 1000) at the video's "
-                            "t = 0: t_log = t_video + S")
+                            "t = 0: t_log = t_video + S; auto: found from the yaw (or the "
+                            "motion) seen in both, with the residual reported")
     video.add_argument("--every-m", type=float, default=DEFAULT_EVERY_M, metavar="M",
                        help=f"keep a frame only M metres (3-D) from the last kept one (default "
                             f"{DEFAULT_EVERY_M}; 0 keeps every frame with a pose)")
@@ -72,7 +73,7 @@ def source_of(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from homing.deploy.formats.calib import CalibrationError, load_calibration
-    from homing.deploy.formats.learning_flight import FlightError
+    from homing.deploy.formats.learning_flight import FlightError, finite_number
     from homing.deploy.options import parse_pair
     from homing.train.import_log import import_video
     from homing.train.importer import FlightImportError, import_images
@@ -82,9 +83,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--nest N,E is required with --images (the CSV does not say where the "
                          "nest is)")
     if source == "video" and args.sync_offset is None:
-        raise UsageError("--sync-offset S is required with --video (automatic alignment is not "
-                         "implemented yet): the autopilot's boot time in seconds at the video's "
-                         "first frame")
+        raise UsageError("--sync-offset S|auto is required with --video: the autopilot's boot "
+                         "time in seconds at the video's first frame, or auto to find it from "
+                         "the motion seen in both")
+    sync = None if args.sync_offset in (None, "auto") else finite_number(
+        args.sync_offset, "value", "--sync-offset (seconds or auto)", UsageError)
     nest = None if args.nest is None else parse_pair(args.nest, "--nest")
     try:
         lens = load_calibration(args.calib)
@@ -94,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                 args.images, args.positions, lens, nest, args.out, progress=not args.quiet)}
         else:
             report = import_video(args.video, args.log, lens, args.out,
-                                  sync_offset_s=args.sync_offset, every_m=args.every_m,
+                                  sync_offset_s=sync, every_m=args.every_m,
                                   nest_ned_m=nest, color=args.color,
                                   progress=not args.quiet).as_dict()
     except (FlightImportError, FlightError, CalibrationError, OSError) as e:

@@ -36,6 +36,7 @@ from homing.deploy.formats.progress import Progress
 from homing.deploy.lens import LensModel
 from homing.deploy.pose_series import MAX_GAP_S, Sample, far_enough, interpolate
 from homing.deploy.unwarp import to_gray
+from homing.train.import_sync import Sync, find_offset, log_series, video_motion
 from homing.train.importer import FlightImportError, write_flight_atomically
 
 POSITION: Final = "LOCAL_POSITION_NED"
@@ -222,11 +223,16 @@ class VideoImport:
     without_pose: int = 0      # outside the log's span, or in a telemetry gap
     too_close: int = 0         # nearer than --every-m to the last kept frame
     video_span_s: tuple[float, float] = (0.0, 0.0)
+    sync: Sync | None = None   # --sync-offset auto: what the alignment found
 
     def as_dict(self) -> dict[str, object]:
-        return {"frames": self.kept, "video_frames": self.video_frames,
-                "without_pose": self.without_pose, "too_close": self.too_close,
-                "video_span_s": [round(t, 3) for t in self.video_span_s]}
+        out: dict[str, object] = {
+            "frames": self.kept, "video_frames": self.video_frames,
+            "without_pose": self.without_pose, "too_close": self.too_close,
+            "video_span_s": [round(t, 3) for t in self.video_span_s]}
+        if self.sync is not None:
+            out["sync"] = self.sync.as_dict()
+        return out
 
 
 def default_nest(log: PoseLog, sync_offset_s: float) -> tuple[float, float]:
@@ -246,24 +252,31 @@ def check_frame(frame: NDArray[np.uint8], lens: LensModel, where: str) -> None:
 
 
 def import_video(video: Path, log_path: Path, lens: LensModel, out: Path, *,
-                 sync_offset_s: float, every_m: float, nest_ned_m: tuple[float, float] | None,
-                 color: bool = False, progress: bool = False) -> VideoImport:
-    """The video + log source; returns what happened to the frames."""
+                 sync_offset_s: float | None, every_m: float,
+                 nest_ned_m: tuple[float, float] | None, color: bool = False,
+                 progress: bool = False) -> VideoImport:
+    """The video + log source; returns what happened to the frames. `sync_offset_s` None:
+    found from the motion seen in both (train/import_sync.py)."""
     if not every_m >= 0:
         raise FlightImportError(f"--every-m must be >= 0, got {every_m}")
-    if not math.isfinite(sync_offset_s):
+    if sync_offset_s is not None and not math.isfinite(sync_offset_s):
         raise FlightImportError(f"--sync-offset must be a finite number, got {sync_offset_s}")
     if not video.is_file():  # before reading a long log
         raise FlightImportError(f"{video}: no such video file (--video)")
     log = read_log(log_path)
+    result = VideoImport()
+    if sync_offset_s is None:
+        result.sync = find_offset(video_motion(lambda: video_frames(video), lens),
+                                  log_series(log.positions, log.yaws))
+        sync_offset_s = result.sync.offset_s
     nest = nest_ned_m if nest_ned_m is not None else default_nest(log, sync_offset_s)
     meta = FlightMeta(lens=lens, nest_ned_m=nest,
                       camera={"source": "imported video", "video": str(video.resolve()),
-                              "gray": not color, "sync_offset_s": sync_offset_s},
+                              "gray": not color, "sync_offset_s": sync_offset_s,
+                              **({} if result.sync is None else {"sync": result.sync.as_dict()})},
                       vehicle={"type": "imported", "log": str(log_path.resolve())},
                       notes=f"imported by homing-train import from {video.name} and "
                             f"{log_path.name}")
-    result = VideoImport()
 
     def fill(writer: FlightWriter) -> None:
         last: FlightPose | None = None

@@ -31,6 +31,7 @@ from homing.train.import_log import (
     pose_log,
     read_log,
 )
+from homing.train.import_sync import LogSeries, VideoMotion, find_offset
 
 LENS = LensModel(160, 120, 79.5, 59.5, 20.0, 55.0)
 FPS = 10.0
@@ -46,18 +47,18 @@ def truth(t_s: float) -> tuple[float, float, float, float]:
     return 0.5 * u, math.sin(0.3 * u), -2.0 - 0.01 * u, yaw
 
 
-def tlog_bytes() -> bytes:
+def tlog_bytes(path_of=truth) -> bytes:
     mav = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     records = []
     for k in range(201):                       # 100.00 .. 110.00 s at 20 Hz
         t = LOG_START_S + 0.05 * k
-        n, e, d, _ = truth(t)
+        n, e, d, _ = path_of(t)
         records.append((t, mav2.MAVLink_local_position_ned_message(
             round(t * 1000), n, e, d, 0.5, 0.0, 0.0)))
     for k in range(276):                       # 99.50 .. 110.50 s at 25 Hz
         t = 99.5 + 0.04 * k
-        records.append((t, mav2.MAVLink_attitude_message(round(t * 1000), 0.0, 0.0, truth(t)[3],
-                                                         0.0, 0.0, 0.0)))
+        records.append((t, mav2.MAVLink_attitude_message(round(t * 1000), 0.0, 0.0,
+                                                         path_of(t)[3], 0.0, 0.0, 0.0)))
     records.append((100.5, mav2.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)))  # not ours
     records.sort(key=lambda r: r[0])
     # tlog: a big-endian uint64 of Unix microseconds (the receiving GCS's clock), then the frame
@@ -161,7 +162,7 @@ def test_frames_of_another_size_and_missing_options(
     assert "v.mp4 frame 0 is 160 x 120 px but the calibration is for 200 x 120" in \
         capsys.readouterr().err
     assert run_import(recording, tmp_path / "f") == 2
-    assert "--sync-offset S is required" in capsys.readouterr().err
+    assert "--sync-offset S|auto is required" in capsys.readouterr().err
     assert train_main(["import", "--video", str(video), "--calib", str(other), "--out",
                        str(tmp_path / "f")]) == 2
     assert "--log missing" in capsys.readouterr().err
@@ -178,6 +179,91 @@ def test_frames_of_another_size_and_missing_options(
                       "99") == 2
     assert "none.mp4: no such video file (--video)" in capsys.readouterr().err
     assert not (tmp_path / "f").exists()
+
+
+# --- --sync-offset auto ------------------------------------------------------------------------
+
+
+def turning(t_s: float) -> tuple[float, float, float, float]:
+    """truth's path with a yaw that turns unevenly (a steady turn could not be aligned)."""
+    n, e, d, _ = truth(t_s)
+    u = t_s - LOG_START_S
+    return n, e, d, math.remainder(2.5 + 0.25 * u + 0.6 * math.sin(0.9 * u), 2 * math.pi)
+
+
+def scene_frame(yaw_rad: float) -> np.ndarray:
+    """The raw donut of a scene far away (a texture of world azimuth and elevation) seen at
+    vehicle yaw `yaw_rad`: only the yaw changes what the camera sees."""
+    ys, xs = np.mgrid[0:LENS.image_height_px, 0:LENS.image_width_px]
+    az, el = LENS.ray_from_pixel(xs, ys)
+    world = az + yaw_rad
+    value = 120 + sum(40 / k * np.cos(k * world + 1.3 * k * k) for k in range(1, 12)) \
+        + 30 * np.sin(3 * el + np.cos(5 * world))
+    gray = np.nan_to_num(value, nan=0.0).clip(0, 255).astype(np.uint8)
+    return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+
+
+@pytest.fixture(scope="module")
+def turning_recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("turn")
+    (root / "flight.tlog").write_bytes(tlog_bytes(turning))
+    writer = cv2.VideoWriter(str(root / "v.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                             (LENS.image_width_px, LENS.image_height_px))
+    for i in range(FRAMES):
+        writer.write(scene_frame(turning(i / FPS + SYNC_S)[3]))
+    writer.release()
+    save_calibration(LENS, root / "calib.yaml")
+    return root / "v.mp4", root / "flight.tlog", root / "calib.yaml"
+
+
+def test_auto_sync_finds_the_offset_from_the_turns_seen_in_both(
+        turning_recording: tuple[Path, Path, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "flight"
+    assert run_import(turning_recording, out, "--sync-offset", "auto", "--every-m", "0") == 0
+    sync = json.loads(capsys.readouterr().out)["sync"]
+    assert sync["method"] == "yaw" and sync["intervals"] >= 90
+    assert sync["offset_s"] == pytest.approx(SYNC_S, abs=0.03)  # 1.5 cm at 0.5 m/s
+    assert sync["residual_deg"] < 0.5   # per 0.1 s frame interval, turns of 1-8 deg
+    flight = read_flight(out)
+    assert flight.meta.camera["sync"] == sync
+    assert flight.meta.camera["sync_offset_s"] == pytest.approx(sync["offset_s"], abs=1e-4)
+    n, e, _, yaw = turning(flight.poses[0].t_s)
+    assert math.hypot(flight.poses[0].north_m - n, flight.poses[0].east_m - e) < 1e-3
+
+
+def test_auto_sync_refuses_a_steady_turn(recording: tuple[Path, Path, Path], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    video, _, calib = recording
+    steady = tmp_path / "steady.tlog"
+    steady.write_bytes(tlog_bytes())         # truth turns at 40 deg/s throughout
+    writer = cv2.VideoWriter(str(tmp_path / "s.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                             (LENS.image_width_px, LENS.image_height_px))
+    for i in range(40):
+        writer.write(scene_frame(truth(i / FPS + SYNC_S)[3]))
+    writer.release()
+    assert run_import((tmp_path / "s.mp4", steady, calib), tmp_path / "f", "--sync-offset",
+                      "auto") == 2
+    assert "no offset stands out" in capsys.readouterr().err
+    assert run_import((video, steady, calib), tmp_path / "f", "--sync-offset", "soon") == 2
+    assert "--sync-offset (seconds or auto): value 'soon' is not a number" in \
+        capsys.readouterr().err
+
+
+def test_motion_alignment_without_turns() -> None:
+    """A flight at one yaw: the image change per frame follows the distance flown."""
+    times = np.arange(60) / 10.0
+    speed = lambda t: 0.2 + 0.5 * np.abs(np.sin(0.8 * t))  # noqa: E731
+    offset = 42.3
+    pos_t = np.arange(0, 12, 0.05) + 40.0
+    north = np.cumsum(speed(pos_t - 40.0)) * 0.05
+    log = LogSeries(pos_t, np.stack([north, 0 * north, 0 * north], axis=1), pos_t,
+                    np.zeros_like(pos_t))
+    moved = log.displacements(times[:-1] + offset, times[1:] + offset)
+    motion = VideoMotion(times, np.zeros(59), 0.05 + 3.0 * moved)
+    sync = find_offset(motion, log)
+    assert sync.method == "motion" and sync.offset_s == pytest.approx(offset, abs=0.03)
+    assert sync.residual < 1e-3
 
 
 # --- an ArduPilot DataFlash log (.bin) -------------------------------------------------------
