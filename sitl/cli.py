@@ -22,6 +22,8 @@ TABLE = CommandTable("homing-sitl", __doc__.splitlines()[0], {
     "render": _command("render_cli", "render one raw frame or panorama, or a contact sheet"),
     "learning-flight": _command("learning_flight",
                                 "render a learning flight folder (grid or spiral)"),
+    "recording": _command("recording", "a learning flight as a video and a tlog, on their own "
+                                        "clocks, with the truth (homing-train import)"),
     "run": _command("run", "run the simulated vehicle: MAVLink autopilot stub + camera stream"),
     "camera": _command("camera_follow", "the camera alone, following any MAVLink vehicle "
                                         "(--follow URL)"),
