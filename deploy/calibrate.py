@@ -3,6 +3,7 @@
     homing-calibrate FRAME [FRAME ...] --out calib.yaml [--preview preview.png]
                      [--flip/--no-flip] [--yaw-offset-deg X] [--elevation-deg MIN MAX]
     homing-calibrate --check calib.yaml FRAME [FRAME ...]
+    homing-calibrate --verify FLIGHT/ [--calib calib.yaml]
     homing-calibrate --center CX,CY --radii RIN,ROUT --image-size W,H --out calib.yaml
                      [FRAME ...] [--preview preview.png] [--flip/--no-flip] [--yaw-offset DEG]
 
@@ -17,6 +18,7 @@ the top-left pixel: a 1024 px wide image's centre is x = 511.5.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -35,9 +37,11 @@ from homing.deploy.annulus import (
     check_annulus,
     fit_annulus_frames,
 )
+from homing.deploy.calib_verify import verify
 from homing.deploy.conventions import column_of_relative_azimuth, relative_azimuth_deg
 from homing.deploy.formats.calib import CalibrationError, load_calibration, save_calibration
 from homing.deploy.formats.cli import ExitCode
+from homing.deploy.formats.learning_flight import FlightError, read_flight
 from homing.deploy.lens import LensError, LensModel
 from homing.deploy.unwarp import FrameError, Unwarper, to_gray
 
@@ -45,6 +49,10 @@ DEFAULT_VIDEO_FRAMES = 8
 GRID_STEP_DEG = 30
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 _VIDEO_SUFFIXES = {".avi", ".mp4", ".mkv", ".mov", ".mjpg", ".mjpeg", ".h264", ".webm"}
+
+
+class VerifyFailed(Exception):
+    """--verify: the flight's motion contradicts the calibration."""
 
 
 class CalibrateError(Exception):
@@ -242,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", type=Path, metavar="CALIB",
                    help="measure this calibration on the frames instead; fails where the frames "
                         "show no rims at its circles or rims elsewhere")
+    p.add_argument("--verify", type=Path, metavar="FLIGHT",
+                   help="check a learning flight's calibration (its own, or --calib) against "
+                        "the flight's motion: handedness and forward offset; fails on a "
+                        "mismatch (docs/calibrate.md)")
+    p.add_argument("--calib", type=Path, metavar="CALIB",
+                   help="with --verify: the calibration to check (default: the flight's)")
     p.add_argument("--center", metavar="CX,CY",
                    help="known annulus centre (px; origin at the top-left pixel's centre): "
                         "write the geometry as given, no search")
@@ -346,9 +360,29 @@ def run_known(args: argparse.Namespace, frames: list[NDArray[np.uint8]]) -> int:
     return ExitCode.OK
 
 
+def run_verify(flight_dir: Path, calib: Path | None) -> int:
+    """The verification on stdout (JSON); fails (one line on stderr) on a mismatch."""
+    flight = read_flight(flight_dir)
+    lens = None if calib is None else load_calibration(calib)
+    result = verify(flight, lens)
+    print(json.dumps(result.as_dict()))
+    name = calib if calib is not None else flight_dir / "meta.json"
+    if result.verdict in ("mirrored", "offset"):
+        raise VerifyFailed(f"{name}: {result.reason}")
+    if result.verdict == "inconclusive":
+        print(f"homing-calibrate: warning: {flight_dir}: {result.reason}", file=sys.stderr)
+    return ExitCode.OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.verify is not None:
+            if args.out is not None or args.check is not None or args.frames:
+                raise CalibrateError("--verify FLIGHT takes no frames, --out or --check")
+            return run_verify(args.verify, args.calib)
+        if args.calib is not None:
+            raise CalibrateError("--calib is for --verify FLIGHT")
         if args.check is None and args.out is None:
             raise CalibrateError("give --out calib.yaml (or --check calib.yaml)")
         if args.video_frames < 1:
@@ -375,7 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.check is not None:
             return run_check(args.check, frames, args.frames)
         return run_calibrate(args, frames)
-    except (CalibrateError, CalibrationError, LensError, FrameError) as e:
+    except (CalibrateError, CalibrationError, LensError, FrameError, FlightError,
+            VerifyFailed) as e:
         print(f"homing-calibrate: {e}", file=sys.stderr)
     except AnnulusNotFound as e:
         print(f"homing-calibrate: no annulus found: {e}", file=sys.stderr)

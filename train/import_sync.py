@@ -18,12 +18,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from homing.deploy import conventions as cv
 from homing.deploy.lens import LensModel
+from homing.deploy.panorama_motion import azimuth_rows, yaw_step_deg
 from homing.deploy.pose_series import Sample
 from homing.deploy.ridf import best_turn, ridf, view_code
 from homing.deploy.unwarp import Unwarper, to_gray
@@ -32,9 +31,6 @@ from homing.train.importer import FlightImportError
 MIN_OVERLAP: Final = 0.5        # of the video's frame intervals, inside the log at a candidate S
 MIN_YAW_SD_DEG: Final = 0.5     # per frame interval: below it the video has no turn to align
 DISTINCT: Final = 0.5           # the best cost must be below this fraction of the median one
-YAW_ROWS: Final = 50            # rows of the panorama the yaw is measured on
-YAW_MAX_CYCLES: Final = 120     # azimuth frequencies used (cycles per turn: 3 deg and longer)
-YAW_UPSAMPLE: Final = 8         # correlation grid: 0.2 deg / 8
 FINE_STEPS: Final = 40          # fine grid points across one coarse step either side
 
 
@@ -60,31 +56,6 @@ class Sync:
                 key: round(self.residual, 4), "intervals": self.intervals}
 
 
-def _rows(panorama: NDArray) -> NDArray[np.float32]:
-    """The panorama shrunk to YAW_ROWS rows at full azimuth resolution."""
-    small = cv2.resize(np.asarray(panorama, dtype=np.float32), (panorama.shape[1], YAW_ROWS),
-                       interpolation=cv2.INTER_AREA)
-    return small - small.mean(axis=1, keepdims=True)
-
-
-def yaw_step_deg(rows: NDArray, previous_rows: NDArray) -> float:
-    """The yaw change (degrees, clockwise +) from `previous_rows` to `rows` (both `_rows` of a
-    panorama): phase correlation along the azimuth, to a fraction of a column. A gaze turned
-    by y degrees is the old view rolled by roll_shift's columns (conventions.roll_gaze)."""
-    cols = rows.shape[1]
-    cross = (np.fft.rfft(rows, axis=1) * np.conj(np.fft.rfft(previous_rows, axis=1))).sum(axis=0)
-    cross[0] = 0.0
-    cross[YAW_MAX_CYCLES + 1:] = 0.0  # the unwarp's fixed pixel-grid pattern lives up there
-    n = cols * YAW_UPSAMPLE           # the zero-padded spectrum: a finer correlation grid
-    corr = np.fft.irfft(cross, n=n)
-    k = int(np.argmax(corr))
-    lo, mid, hi = corr[k - 1], corr[k], corr[(k + 1) % n]
-    curve = lo - 2 * mid + hi
-    shift = k + (float(np.clip(0.5 * (lo - hi) / curve, -0.5, 0.5)) if curve < 0 else 0.0)
-    shift = ((shift + n / 2) % n - n / 2) / YAW_UPSAMPLE  # np.roll shift in columns
-    return -shift / cv.COLUMNS_PER_DEG
-
-
 def video_motion(open_frames: Callable[[], Iterable[tuple[int, float, NDArray[np.uint8]]]],
                  lens: LensModel) -> VideoMotion:
     """The motion of every frame interval of a video: (index, time, frame) tuples, read twice.
@@ -94,7 +65,7 @@ def video_motion(open_frames: Callable[[], Iterable[tuple[int, float, NDArray[np
     unwarp = Unwarper(lens)
     total, count = None, 0
     for _, _, frame in open_frames():
-        rows = _rows(unwarp(to_gray(frame)))
+        rows = azimuth_rows(unwarp(to_gray(frame)))
         total = rows.astype(np.float64) if total is None else total + rows
         count += 1
     if total is None or count < 3:
@@ -104,7 +75,7 @@ def video_motion(open_frames: Callable[[], Iterable[tuple[int, float, NDArray[np
     previous: tuple[NDArray, NDArray] | None = None
     for _, t_s, frame in open_frames():
         pano = unwarp(to_gray(frame))
-        now = (_rows(pano) - static, view_code(pano))
+        now = (azimuth_rows(pano) - static, view_code(pano))
         if previous is not None:
             yaw.append(yaw_step_deg(now[0], previous[0]))
             _, diff = best_turn(ridf(now[1], previous[1]))

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 
 from homing.deploy import conventions as cv
+from homing.deploy.calib_verify import verify as verify_calibration
 from homing.deploy.dataset import DEFAULT_EXCLUDE_RADIUS_M, GAZES_PER_LOCATION, PanoramaDataset
 from homing.deploy.formats.calib import calibration_hash, save_calibration
 from homing.deploy.formats.learning_flight import read_flight
@@ -382,6 +383,10 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
     flight = read_flight(flight_dir)
     for w in flight.warnings:
         print(f"homing-train: warning: {w}", file=sys.stderr)
+    check = verify_calibration(flight)  # a mirrored calibration trains as well as the true one
+    if check.verdict in ("mirrored", "offset"):
+        print(f"homing-train: warning: {flight_dir}: calibration: {check.reason} "
+              f"(homing-calibrate --verify)", file=sys.stderr)
     dataset = PanoramaDataset.from_flight(flight, label_noise_deg=label_noise_deg,
                                           exclude_radius_m=exclude_radius_m, seed=seed)
     train_set, passes = dataset, config.num_epochs  # passes over the recorded samples
@@ -428,6 +433,7 @@ def train_run(flight_dir: Path, out: Path, *, preset: str = "paper", seed: int =
         "total_time_s": round(time.perf_counter() - t_start, 3),
         "threads": threads,
         "calibration_hash": calibration_hash(flight.meta.lens),
+        "calibration_verify": check.as_dict(),
         "torch": torch.__version__,
     }
     write_atomically(out / "summary.json", lambda p: p.write_text(
