@@ -23,6 +23,7 @@ extra); with Ray on several machines the output folder must be on a shared file 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import shutil
@@ -30,7 +31,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Final
@@ -473,6 +474,75 @@ def run_campaign(cfg: CampaignConfig, command: str = PROG) -> tuple[CampaignSumm
     return summary, report
 
 
+# --- over several forest seeds --------------------------------------------------------------
+
+
+def seed_done(folder: Path) -> bool:
+    """A seed's campaign already finished with every run flown (so --seeds can resume)."""
+    try:
+        doc = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return doc.get("failed_runs") == 0 and len(doc.get("results", ())) == doc.get("runs")
+
+
+def seeds_table(rows: Sequence[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+    """Per seed and over all: home (declared within the radius, by truth), false arrivals,
+    mean steps of the successes, mean final distance."""
+    def row(docs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        steps = [st for d in docs for st in d["steps"] if st is not None]
+        finals = [f for d in docs for f in d["final_error_m"] if f is not None]
+        return {"runs": sum(d["runs"] for d in docs),
+                "arrived_home": sum(d["arrived_home"] for d in docs),
+                "successes": sum(d["successes"] for d in docs),
+                "false_arrivals": sum(d["false_arrivals"] for d in docs),
+                "mean_steps": round(float(np.mean(steps)), 2) if steps else None,
+                "mean_final_distance_m": round(float(np.mean(finals)), 3) if finals else None,
+                "wall_time_s": round(sum(d.get("wall_time_s", 0.0) for d in docs), 1)}
+    return {"seeds": {str(seed): row([doc]) for seed, doc in rows},
+            "all": row([doc for _, doc in rows])}
+
+
+def seeds_markdown(table: dict[str, Any], pattern: str, command: str) -> str:
+    lines = [f"# {pattern} campaigns over forest seeds {', '.join(table['seeds'])}", "",
+             f"`{command}`", "",
+             "| seed | home / runs | false arrivals | mean steps | mean final distance | wall |",
+             "|---|---|---|---|---|---|"]
+    for name, r in [*table["seeds"].items(), ("all", table["all"])]:
+        steps = "-" if r["mean_steps"] is None else f"{r['mean_steps']:.2f}"
+        final = "-" if r["mean_final_distance_m"] is None else \
+            f"{r['mean_final_distance_m']:.3f} m"
+        lines.append(f"| {name} | {r['arrived_home']} / {r['runs']} | {r['false_arrivals']} | "
+                     f"{steps} | {final} | {r['wall_time_s'] / 60:.1f} min |")
+    return "\n".join(lines) + "\n"
+
+
+def run_seeds(cfg: CampaignConfig, seeds: Sequence[int], command: str) -> dict[str, Any]:
+    """The campaign once per forest seed, into OUT/seedN/ (a finished seed is not flown
+    again); OUT/seeds.json and OUT/seeds.md hold the table."""
+    rows = []
+    for seed in seeds:
+        folder = cfg.out / f"seed{seed}"
+        if not seed_done(folder):
+            run_campaign(replace(cfg, seed=seed, out=folder), f"{command} (seed {seed})")
+        rows.append((seed, json.loads((folder / "summary.json").read_text(encoding="utf-8"))))
+    table = seeds_table(rows)
+    write_json(cfg.out / "seeds.json", {**table, "command": command, "pattern": cfg.pattern})
+    (cfg.out / "seeds.md").write_text(seeds_markdown(table, cfg.pattern, command),
+                                      encoding="utf-8")
+    return table
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds: expected forest seeds like 1,2,3, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds: expected distinct forest seeds like 1,2,3, got {text!r}")
+    return seeds
+
+
 # --- CLI ------------------------------------------------------------------------------------
 
 
@@ -494,6 +564,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local process pool (default) or Ray (homing[cluster])")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    p.add_argument("--seeds", default=None, metavar="S,S,...",
+                   help="the campaign once per forest seed (instead of --seed), into "
+                        "OUT/seedN/, with the table in OUT/seeds.md; a finished seed is not "
+                        "flown again")
     p.add_argument("--autopilot", default=None, metavar="URL",
                    help="fly the runs in turn on an autopilot started elsewhere, whose MAVLink "
                         "arrives at udpin:HOST:PORT (as homing-sitl mission --autopilot; "
@@ -518,6 +592,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2
     command = " ".join(["homing-sitl", "campaign", *args.argv])
+    if args.seeds is not None:
+        try:
+            seeds = parse_seeds(args.seeds)
+        except ValueError as e:
+            print(f"{PROG}: {e}", file=sys.stderr)
+            return 2
+        try:
+            table = run_seeds(cfg, seeds, command)
+        except (ToolError, ValueError, OSError) as e:
+            print(f"{PROG}: {e}", file=sys.stderr)
+            return 3
+        print(seeds_markdown(table, cfg.pattern, command), end="")
+        return 0
     try:
         summary, report = run_campaign(cfg, command)
     except (ToolError, ValueError, OSError) as e:

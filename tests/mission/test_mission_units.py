@@ -18,6 +18,9 @@ from homing.deploy.formats.truth import read_truth
 from homing.sitl.campaign import (
     CampaignConfig,
     mean_trajectories,
+    parse_seeds,
+    run_seeds,
+    seed_done,
     starting_points_ne,
     summarize,
 )
@@ -196,6 +199,47 @@ def test_summary_counts_home_runs_and_mean_steps_over_them() -> None:
     assert s.final_error_m == [0.2, 0.4, 2.5, None] and s.steps == [30, 37, None, None]
     assert s.mean_final_error_m == pytest.approx(1.033, abs=1e-3)
     assert s.paper == {"runs": 12, "successes": 10, "mean_steps": 33.5}
+
+
+def test_seeds_table_resumes_finished_seeds_and_sums_over_them(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    import json
+    from dataclasses import asdict
+
+    import homing.sitl.campaign as campaign
+
+    def fake(seed: int, finals: list[float], steps: list[int | None], declared: list[str]):
+        results = [{"status": "done", "outcome": {"success": st is not None, "steps": st,
+                                                  "final_distance_m": f},
+                    "onboard": {"onboard_outcome": d}}
+                   for f, st, d in zip(finals, steps, declared, strict=True)]
+        return {**asdict(summarize(results, "spiral")), "results": results, "wall_time_s": 60.0}
+
+    docs = {1: fake(1, [0.05, 0.1], [6, 8], ["arrived", "arrived"]),
+            2: fake(2, [0.3, 0.07], [None, 5], ["arrived", "arrived"])}
+    flown: list[int] = []
+
+    def run_campaign(cfg, command):  # what the real one leaves behind, per seed
+        flown.append(cfg.seed)
+        cfg.out.mkdir(parents=True)
+        (cfg.out / "summary.json").write_text(json.dumps(docs[cfg.seed]))
+
+    monkeypatch.setattr(campaign, "run_campaign", run_campaign)
+    cfg = CampaignConfig(out=tmp_path / "c", runs=2)
+    table = run_seeds(cfg, [1, 2], "homing-sitl campaign --seeds 1,2")
+    assert flown == [1, 2] and seed_done(tmp_path / "c" / "seed1")
+    assert table["seeds"]["2"]["arrived_home"] == 1 and table["seeds"]["2"]["false_arrivals"] == 1
+    assert table["all"] == {"runs": 4, "arrived_home": 3, "successes": 3, "false_arrivals": 1,
+                            "mean_steps": 6.33, "mean_final_distance_m": 0.13,
+                            "wall_time_s": 120.0}
+    md = (tmp_path / "c" / "seeds.md").read_text()
+    assert "| all | 3 / 4 | 1 | 6.33 | 0.130 m | 2.0 min |" in md
+    run_seeds(cfg, [1, 2], "again")
+    assert flown == [1, 2]   # both finished: nothing flown again
+    with pytest.raises(ValueError, match="--seeds: expected distinct forest seeds"):
+        parse_seeds("1,1")
+    with pytest.raises(ValueError, match="--seeds: expected forest seeds like 1,2,3, got 'a'"):
+        parse_seeds("a")
 
 
 def test_outbound_direction_is_seeded_and_settable() -> None:
