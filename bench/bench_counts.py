@@ -104,7 +104,8 @@ def _source_lines(x0: np.ndarray, y0: np.ndarray, bytes_per_px: int) -> int:
 
 def unwarp_counts(unwarp: Unwarper) -> tuple[Count, Count]:
     """(gray remap, BGR-direct remap) counts from the Unwarper's own fixed-point maps."""
-    map1, map2 = unwarp._map1, unwarp._map2  # noqa: SLF001 - the maps are what remap reads
+    level = unwarp.maps()   # the maps remap reads
+    map1, map2 = level.map1, level.map2
     rows, cols = unwarp.output_shape
     pixels = rows * cols
     x0, y0 = map1[..., 0].ravel(), map1[..., 1].ravel()

@@ -19,6 +19,11 @@ Figures (goal for unwarp_1080_ms: at most 1 ms on this machine):
                           reach; the panoramas are bit-identical)
   unwarp_1080_cv2_threads_ms  unwarp_1080_ms with OpenCV's default thread count (what
                           homing-onboard runs with: it sets none), cv2.getNumberOfCPUs()
+  unwarp_1080_attitude_maps_ms  Unwarper.maps(roll, pitch): building the attitude-compensated
+                          maps of one look (3 deg roll, -2 deg pitch, 20 deg mount yaw); wall
+                          and unwarp_1080_attitude_maps_cpu_ms (process time, for a shared
+                          machine); unwarp_1080_attitude_ms: maps + the unwarp through them;
+                          baseline: LensModel.tilted_panorama_maps, every pixel's ray turned
   unwarp_1080_float_maps_max_levels  parity of the float32 maps with the fixed-point ones on
                           this (noise) frame: the largest difference, grey levels (the reason
                           the fixed-point maps stay, see deploy/unwarp.py)
@@ -26,10 +31,14 @@ Figures (goal for unwarp_1080_ms: at most 1 ms on this machine):
 
 from __future__ import annotations
 
+import math
+import time
+
 import cv2
 import numpy as np
 from _timing import figure, time_ms
 
+from homing.deploy.conventions import level_from_camera
 from homing.deploy.lens import LensModel
 from homing.deploy.unwarp import Unwarper, to_gray, unwarp_naive
 
@@ -58,6 +67,7 @@ def run() -> dict[str, dict]:
     threaded = figure(time_ms(lambda: unwarp(bgr), REPEAT, warmup=10))
     cv2.setNumThreads(1)
     return {
+        **attitude_figures(bgr),
         "unwarp_1080_cv2_threads_ms": threaded,
         "unwarp_1080_float_maps_max_levels": figure([float(levels)], "level"),
         "unwarp_1080_ms": figure(time_ms(lambda: unwarp(bgr), REPEAT, warmup=10),
@@ -71,4 +81,27 @@ def run() -> dict[str, dict]:
         "unwarp_1080_whole_frame_ms": figure(time_ms(
             lambda: cv2.remap(to_gray(bgr), map1, map2, cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_REPLICATE), REPEAT, warmup=10)),
+    }
+
+
+ATTITUDE_REPEAT = 40
+
+
+def attitude_figures(bgr: np.ndarray) -> dict[str, dict]:
+    """The attitude-compensated unwarp's cost per look (maps built per look, no cache)."""
+    lens = LENS.with_changes(yaw_offset_deg=20.0)
+    unwarp = Unwarper(lens)
+    roll, pitch = math.radians(3.0), math.radians(-2.0)
+    turn = level_from_camera(roll, pitch, math.radians(20.0)).T
+    exact = figure(time_ms(lambda: lens.tilted_panorama_maps(turn), 5))
+    unwarp.maps(roll, pitch)   # the node grid, built once per unwarper
+    return {
+        "unwarp_1080_attitude_maps_ms": figure(time_ms(lambda: unwarp.maps(roll, pitch),
+                                                       ATTITUDE_REPEAT, warmup=3),
+                                               baseline=exact["median"]),
+        "unwarp_1080_attitude_maps_cpu_ms": figure(time_ms(
+            lambda: unwarp.maps(roll, pitch), ATTITUDE_REPEAT, warmup=3,
+            clock=time.process_time)),
+        "unwarp_1080_attitude_ms": figure(time_ms(lambda: unwarp(bgr, roll, pitch),
+                                                  ATTITUDE_REPEAT, warmup=3)),
     }

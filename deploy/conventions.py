@@ -142,6 +142,32 @@ def gaze_yaw_rad(vehicle_yaw_rad: ArrayLike, mount_yaw_offset_rad: float) -> Flo
     return wrap_angle(np.add(vehicle_yaw_rad, mount_yaw_offset_rad))
 
 
+def level_from_camera(roll_rad: float, pitch_rad: float, mount_yaw_rad: float
+                      ) -> FloatArray:
+    """3 x 3 rotation of a camera-frame direction (forward, right, down; forward = the gaze)
+    into the level frame at the gaze (x = the gaze's horizontal direction, z down), for a
+    camera mounted at mount_yaw_rad on a body at ATTITUDE's roll (right wing down +) and pitch
+    (nose up +): camera -> body (yaw by the mount), body -> level (the NED body-to-earth
+    rotation R_y(pitch) R_x(roll), yaw-free), level body -> level gaze (yaw back by the mount).
+    Its transpose takes a level ray to the tilted camera's frame."""
+    return _rot_z(-mount_yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad) @ _rot_z(mount_yaw_rad)
+
+
+def _rot_x(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def homing_step(
     position_ne: ArrayLike,
     gaze_yaw: float,

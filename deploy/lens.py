@@ -165,6 +165,61 @@ class LensModel:
         x, y = self.pixel_from_ray(az, el)
         return x.astype(np.float32), y.astype(np.float32)
 
+    def pixel_from_camera_vector(self, v: NDArray) -> tuple[NDArray, NDArray]:
+        """Camera-frame directions v (3, ...): forward, right, down -> raw pixel (x, y), as
+        `pixel_from_ray` of their (azimuth, elevation) but without its trigonometry of the
+        azimuth. Elevations beyond the lens's range are clamped onto the nearer rim: a tilted
+        camera's level view repeats the rim's pixels where the mirror does not reach."""
+        return self.pixel_from_polar(*self.polar_from_camera_vector(v))
+
+    def polar_from_camera_vector(self, v: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Camera-frame directions (3, ...) -> (u, cos phi, sin phi): the profile's argument
+        (unclamped: beyond [0, 1] past a rim) and the image angle's cosine and sine. All three
+        are smooth in the direction, so they may be interpolated (the unwarp's tilted maps)."""
+        vx, vy, vz = np.asarray(v[0]), np.asarray(v[1]), np.asarray(v[2])
+        horizontal = np.hypot(vx, vy)
+        el_min, el_max = math.radians(self.elevation_min_deg), math.radians(self.elevation_max_deg)
+        u = (el_max - np.arctan2(-vz, horizontal)) / (el_max - el_min)
+        # cos and sin of the azimuth are v's horizontal components;
+        # phi = PHI_FORWARD + flip_sign * azimuth
+        cos_az, sin_az = vx / horizontal, self.flip_sign * vy / horizontal
+        cos_phi = math.cos(PHI_FORWARD_RAD) * cos_az - math.sin(PHI_FORWARD_RAD) * sin_az
+        sin_phi = math.sin(PHI_FORWARD_RAD) * cos_az + math.cos(PHI_FORWARD_RAD) * sin_az
+        return u, cos_phi, sin_phi
+
+    def pixel_from_polar(self, u: NDArray, cos_phi: NDArray, sin_phi: NDArray
+                         ) -> tuple[NDArray, NDArray]:
+        """(u, cos phi, sin phi) -> raw pixel (x, y), u clamped onto the rims; in the inputs'
+        precision (float32 arrays stay float32: the unwarp's tilted maps, per pixel)."""
+        u = np.clip(u, 0.0, 1.0)
+        dtype = np.result_type(u, cos_phi, sin_phi)
+        # p(u) by Horner's rule with r's scale and offset folded in: r = a + b * p(u)
+        scale = self.radius_outer_px - self.radius_inner_px
+        coeffs = [c * scale for c in self.profile]
+        coeffs[0] += self.radius_inner_px
+        r = np.full_like(u, coeffs[-1], dtype=dtype)
+        for c in reversed(coeffs[:-1]):
+            r *= u
+            r += dtype.type(c)
+        return self.center_x_px + r * cos_phi, self.center_y_px + r * sin_phi
+
+    def panorama_vectors(self) -> NDArray:
+        """(3, rows, cols) unit directions (forward, right, down) of the panorama's pixels in
+        the level frame at the gaze."""
+        az, el = np.meshgrid(self.panorama_azimuths_rad(), self.panorama_elevations_rad())
+        return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)])
+
+    def tilted_panorama_maps(self, camera_from_level: NDArray, vectors: NDArray | None = None
+                             ) -> tuple[NDArray, NDArray]:
+        """Float32 maps (map_x, map_y) of the level panorama seen through a tilted camera:
+        each panorama pixel's level ray (`vectors`, default `panorama_vectors()`) turned by
+        the 3 x 3 `camera_from_level` (conventions.level_from_camera(...).T) into the
+        camera's frame, and the raw pixel that sees it."""
+        v = self.panorama_vectors() if vectors is None else vectors
+        turned = np.tensordot(np.asarray(camera_from_level, np.float64), v, axes=1)
+        x, y = self.pixel_from_camera_vector(turned)
+        return x.astype(np.float32), y.astype(np.float32)
+
     def with_changes(self, **changes: object) -> LensModel:
         """A copy with some fields changed (validated again)."""
         from dataclasses import fields, replace

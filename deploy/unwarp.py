@@ -20,17 +20,35 @@ the colour frame first and converting the small panorama after measured slower h
 Converting only the annulus (row runs of the taps, in bands) measured slower than the whole
 window: cvtColor's cost on x86 is per row as much as per pixel. `window_gray` and `remap` are
 the two stages (the pipeline times them apart); `__call__` is both.
+
+Attitude compensation (`maps(roll_rad, pitch_rad)`): the camera is fixed to the body, so a
+tilted vehicle's frame shows the world along a tilted axis, and the level unwarp turns the
+horizon into a sine wave across the panorama (5 degrees of tilt: the network's error went from
+9 to 72 degrees, issue 17). The compensated maps sample, for each panorama pixel's level ray
+(gaze-relative azimuth, elevation), the raw pixel that sees it through the tilted camera
+(conventions.level_from_camera; rows beyond the mirror's reach repeat its rim). The raw pixel
+is a smooth function of the panorama pixel (no seam: x and y, not an angle), so the rays are
+turned exactly on a grid every TILT_GRID_STEP rows and columns and bilinearly upsampled by one
+cv2.remap whose fractions (k / 4) the remap's 1/32 table holds exactly: within 0.02 px of
+turning every pixel's ray (tests/world/test_attitude_unwarp.py), about a thirteenth of its
+cost: 7 ms of CPU, 11 ms wall on a loaded 2-core machine, built per look, no cache (bench:
+unwarp_1080_attitude_maps_ms). Zero roll and pitch return the level maps themselves.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Final
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from homing.deploy.conventions import level_from_camera
 from homing.deploy.lens import LensModel
+
+TILT_GRID_STEP: Final = 4  # tilted maps: rays turned exactly every 4th row and column
 
 
 class FrameError(ValueError):
@@ -48,25 +66,54 @@ def to_gray(frame: NDArray) -> NDArray[np.uint8]:
     raise FrameError(f"frame has shape {frame.shape}: expected H x W gray or H x W x 3 BGR")
 
 
+@dataclass(frozen=True)
+class RemapMaps:
+    """What one unwarp reads: fixed-point maps (shifted into the window) and the window."""
+
+    map1: NDArray
+    map2: NDArray
+    window: tuple[slice, slice]
+
+    @classmethod
+    def of(cls, map_x: NDArray, map_y: NDArray, width_px: int, height_px: int,
+           window: tuple[slice, slice] | None = None) -> RemapMaps:
+        """From float maps; `window` (one that holds every tap) saves finding it."""
+        map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+        if window is None:
+            window, _ = tap_window(map1, width_px, height_px)
+        origin = np.array([window[1].start, window[0].start], np.int16)
+        return cls(map1 - origin, map2, window)
+
+
 @dataclass
 class Unwarper:
     """Unwarps raw frames of one calibrated lens; build once, call per frame."""
 
     lens: LensModel
-    _map1: NDArray = field(init=False, repr=False)
-    _map2: NDArray = field(init=False, repr=False)
-    _window: tuple[slice, slice] = field(init=False, repr=False)
+    _level: RemapMaps = field(init=False, repr=False)
+    _tilt: _TiltGrid | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         map_x, map_y = self.lens.panorama_maps()
-        map1, self._map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        self._window, origin = tap_window(map1, self.lens.image_width_px,
-                                          self.lens.image_height_px)
-        self._map1 = map1 - np.array(origin, np.int16)
+        self._level = RemapMaps.of(map_x, map_y, self.lens.image_width_px,
+                                   self.lens.image_height_px)
 
     @property
     def output_shape(self) -> tuple[int, int]:
         return self.lens.output_rows, self.lens.output_cols
+
+    def maps(self, roll_rad: float = 0.0, pitch_rad: float = 0.0) -> RemapMaps:
+        """The maps for a camera on a body at ATTITUDE's roll (right wing down +) and pitch
+        (nose up +): the level ones, the very same object, at zero."""
+        if roll_rad == 0 and pitch_rad == 0:
+            return self._level
+        if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
+            raise ValueError(f"attitude must be finite, got roll {roll_rad}, pitch {pitch_rad}")
+        if self._tilt is None:
+            self._tilt = _TiltGrid.of(self.lens)
+        map_x, map_y = self._tilt.maps(self.lens, roll_rad, pitch_rad)
+        return RemapMaps.of(map_x, map_y, self.lens.image_width_px, self.lens.image_height_px,
+                            self._tilt.window)
 
     def check_frame(self, frame: NDArray) -> None:
         if not isinstance(frame, np.ndarray):
@@ -80,20 +127,77 @@ class Unwarper:
                 f"{expected[1]} x {expected[0]}: recalibrate or fix the camera mode"
             )
 
-    def window_gray(self, frame: NDArray) -> NDArray[np.uint8]:
+    def window_gray(self, frame: NDArray, maps: RemapMaps | None = None) -> NDArray[np.uint8]:
         """The gray window of a checked gray or BGR frame that `remap` reads (a view of a
         gray frame; the conversion of that window alone for a BGR one)."""
-        return to_gray(frame[self._window])
+        return to_gray(frame[(maps or self._level).window])
 
-    def remap(self, window: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        """`window_gray`'s window -> uint8 (rows, cols) panorama."""
-        return cv2.remap(window, self._map1, self._map2, cv2.INTER_LINEAR,
+    def remap(self, window: NDArray[np.uint8], maps: RemapMaps | None = None
+              ) -> NDArray[np.uint8]:
+        """`window_gray`'s window (of the same maps) -> uint8 (rows, cols) panorama."""
+        m = maps or self._level
+        return cv2.remap(window, m.map1, m.map2, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
 
-    def __call__(self, frame: NDArray) -> NDArray[np.uint8]:
-        """uint8 gray or BGR raw frame -> uint8 (rows, cols) panorama."""
+    def __call__(self, frame: NDArray, roll_rad: float = 0.0, pitch_rad: float = 0.0
+                 ) -> NDArray[np.uint8]:
+        """uint8 gray or BGR raw frame -> uint8 (rows, cols) panorama, the level view of a
+        camera at this roll and pitch (level: the calibration's unwarp)."""
         self.check_frame(frame)
-        return self.remap(self.window_gray(frame))
+        maps = self.maps(roll_rad, pitch_rad)
+        return self.remap(self.window_gray(frame, maps), maps)
+
+
+@dataclass(frozen=True)
+class _TiltGrid:
+    """The panorama's level rays on nodes every TILT_GRID_STEP rows and columns (the last row
+    and a column at 360 degrees included, so every pixel lies in a cell), and the constant
+    remap that upsamples node values bilinearly onto every pixel."""
+
+    vectors: NDArray      # (3, node rows, node cols)
+    up_x: NDArray         # (rows, cols) float32: each pixel's fractional node column
+    up_y: NDArray
+    window: tuple[slice, slice]  # holds every tap: they all lie on the mirror (clamped)
+
+    @classmethod
+    def of(cls, lens: LensModel) -> _TiltGrid:
+        rows, cols, k = lens.output_rows, lens.output_cols, TILT_GRID_STEP
+        node_rows = np.arange(0, rows - 1 + k, k).clip(max=rows - 1)
+        node_cols = np.arange(0, cols + k, k)  # a node at (or past) 360 degrees
+        els = lens.panorama_elevations_rad()
+        el_step = float(els[1] - els[0])
+        el = els[0] + node_rows * el_step
+        az0 = float(lens.panorama_azimuths_rad()[0])
+        az = az0 + node_cols * (2.0 * math.pi / cols)
+        a, e = np.meshgrid(az, el)
+        vectors = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
+        # a clipped last row node repeats it; its pixels then interpolate within that cell
+        row_pos = np.interp(np.arange(rows), node_rows, np.arange(len(node_rows)))
+        col_pos = np.arange(cols) / k
+        up_x, up_y = np.meshgrid(col_pos.astype(np.float32), row_pos.astype(np.float32))
+        return cls(vectors, up_x, up_y, mirror_window(lens))
+
+    def maps(self, lens: LensModel, roll_rad: float, pitch_rad: float
+             ) -> tuple[NDArray, NDArray]:
+        turn = level_from_camera(roll_rad, pitch_rad, math.radians(lens.yaw_offset_deg))
+        turned = np.tensordot(turn.T, self.vectors, axes=1)
+        # upsampled before the rim's clamp (a kink) is applied per pixel
+        nodes = np.dstack(lens.polar_from_camera_vector(turned)).astype(np.float32)
+        up = cv2.remap(nodes, self.up_x, self.up_y, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+        x, y = lens.pixel_from_polar(up[..., 0], up[..., 1], up[..., 2])
+        return x.astype(np.float32), y.astype(np.float32)
+
+
+def mirror_window(lens: LensModel) -> tuple[slice, slice]:
+    """A (rows, cols) window holding every bilinear tap of a pixel within the outer rim (a
+    pixel's margin each side for the maps' rounding; to the frame's edge where it reaches)."""
+    w, h = lens.image_width_px, lens.image_height_px
+    x0 = max(math.floor(lens.center_x_px - lens.radius_outer_px) - 1, 0)
+    y0 = max(math.floor(lens.center_y_px - lens.radius_outer_px) - 1, 0)
+    x1 = min(math.floor(lens.center_x_px + lens.radius_outer_px) + 3, w)
+    y1 = min(math.floor(lens.center_y_px + lens.radius_outer_px) + 3, h)
+    return slice(y0, y1), slice(x0, x1)
 
 
 def tap_window(map1: NDArray[np.int16], width_px: int, height_px: int

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from homing.deploy.conventions import PANO_COLS, PANO_ROWS, gaze_yaw_rad
+from homing.deploy.conventions import PANO_COLS, PANO_ROWS, gaze_yaw_rad, level_from_camera
 from homing.deploy.lens import LensError, LensModel
 from homing.sitl import _world_kernel as kernel
 from homing.sitl.conditions import Conditions, ConditionsError, Lighting, WindSpec
@@ -697,8 +697,7 @@ class _RawMaps:
             return self.map1, self.map2
         assert self.base_x is not None and self.base_y is not None and self.inside is not None
         c = self.coarse
-        turn = (_rot_z(-mount_yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad)
-                @ _rot_z(mount_yaw_rad))
+        turn = level_from_camera(roll_rad, pitch_rad, mount_yaw_rad)
         du = np.empty(c.shape, np.float32)
         dv = np.empty(c.shape, np.float32)
         kernel.tilt_deltas(du, dv, c.rays, c.az, c.el, turn, c.col_step, c.row_step)
@@ -749,21 +748,6 @@ class _CoarseRays:
         return cls(shape=(ch, cw), rays=np.ascontiguousarray(rays), az=az.copy(), el=el.copy(),
                    col_step=2.0 * math.pi / big.output_cols,
                    row_step=float(els[0] - els[1]))
-
-
-def _rot_x(a: float) -> NDArray[np.float64]:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(a: float) -> NDArray[np.float64]:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(a: float) -> NDArray[np.float64]:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def lens_background(lens: LensModel) -> NDArray[np.uint8]:

@@ -483,7 +483,7 @@ def test_tilted_maps_match_the_exact_rotation(landmarks: World, roll_deg: float,
                                               pitch_deg: float) -> None:
     """The remap's shifts come from a coarse grid, upsampled: against every mirror pixel's
     ray turned exactly, within a small fraction of a panorama column or row."""
-    from homing.sitl.render import _rot_x, _rot_y, _rot_z
+    from homing.deploy.conventions import level_from_camera
 
     lens = default_lens(540).with_changes(yaw_offset_deg=20.0)
     r = Renderer(landmarks, lens)
@@ -496,7 +496,7 @@ def test_tilted_maps_match_the_exact_rotation(landmarks: World, roll_deg: float,
     az, el = lens.ray_from_pixel(xx, yy)
     inside = np.isfinite(el)
     a, e = az[inside], el[inside]
-    turn = _rot_z(-mount) @ _rot_y(pose.pitch_rad) @ _rot_x(pose.roll_rad) @ _rot_z(mount)
+    turn = level_from_camera(pose.roll_rad, pose.pitch_rad, mount)
     d = turn @ np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
     cols = maps.pano_shape[1]
     el_max = math.atan(maps.rays.tan_el[0])
