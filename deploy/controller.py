@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, Final
 
+from homing.deploy.attitude import attitude_at_capture
 from homing.deploy.camera import (
     CameraError,
     Frame,
@@ -368,8 +369,10 @@ class HomingController:
                 refusals = self._refused(record, tel, reason, refusals)
                 continue
             self._last_look_frame = frame
+            attitude = attitude_at_capture(tel, frame.t_capture_s)   # logged whether used or not
+            record.update(attitude.log_fields() if attitude else {})
             try:
-                look = self.pipeline.look(frame.image, tel.yaw_rad)
+                look = self.pipeline.look(frame.image, tel.yaw_rad, attitude)
             except (BlankView, FrameError) as e:  # the camera shows no scene: a camera fault
                 self._camera_fault(record, f"camera: no usable view ({e})", camera_ok_s, frame)
                 self._sleep(0.2)   # until it comes back (sun, dark), without spinning

@@ -72,11 +72,13 @@ def run(args: argparse.Namespace) -> int:
     except (UsageError, CalibrationError, ModelError, HomingLogError, ValueError) as e:
         raise UsageError(str(e)) from None
     board = server.board if server else StatusBoard()
-    pipeline = Pipeline(lens, engine, unwarp_lens=unwarp_lens, gazes=k)
+    pipeline = Pipeline(lens, engine, unwarp_lens=unwarp_lens, gazes=k,
+                        attitude_unwarp=bool(args.attitude_unwarp))
     log.write("start", argv=args.argv, model=str(args.model), calib=str(args.calib),
               model_path=str(args.model.resolve()), calib_path=str(args.calib.resolve()),
               calib_hash=calibration_hash(lens), camera=args.camera, dry_run=config.dry_run,
               step_m=config.step_m, threads=args.threads, gazes=pipeline.gazes,
+              attitude_unwarp=pipeline.attitude_unwarp,
               method=method.name, memory=None if args.memory is None else str(args.memory),
               memory_path=None if args.memory is None else str(args.memory.resolve()),
               adaptive_step=bool(method.view and method.view.adaptive_step),

@@ -3,6 +3,7 @@ the same or another model or calibration, and show where its decisions differ.
 
     homing-onboard replay --log homing.jsonl [--frames DIR] [--model other.onnx]
                           [--calib calib.yaml] [--min-confidence C] [--json diff.json]
+                          [--attitude-unwarp | --no-attitude-unwarp]
 
 The flight must have been flown with `--save-frames DIR` (each look's raw frame, named in its
 log line). Each look is decided again by `decisions.decide_look`, the function the controller
@@ -25,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from homing.deploy.attitude import recorded_attitude
 from homing.deploy.camera import reduced_lens
 from homing.deploy.controller import ControllerConfig
 from homing.deploy.conventions import angular_error_deg
@@ -164,7 +166,7 @@ def replay_look(pipeline: Pipeline, image: Any, rec: dict[str, Any], history: Lo
     from homing.deploy.unwarp import FrameError
 
     try:
-        look = pipeline.look(image, rec["yaw_rad"])
+        look = pipeline.look(image, rec["yaw_rad"], recorded_attitude(rec, "step line"))
     except (InferenceRefused, FrameError) as e:
         return Decision(HOLD, None, None, f"inference refused: {e}", None)
     origin = rec.get("step_from_ne")   # where the flight started its step (step_origin)
@@ -216,9 +218,10 @@ def compare(a: Decision, b: Decision, tolerance_deg: float = 0.0) -> tuple[float
 def replay_log(log: str | Path, frames: str | Path | None = None,
                model: str | Path | None = None, calib: str | Path | None = None, *,
                run: int = -1, threads: int | None = None, min_confidence: float | None = None,
-               tolerance_deg: float = 0.0, memory: str | Path | None = None) -> ReplayReport:
+               tolerance_deg: float = 0.0, memory: str | Path | None = None,
+               attitude_unwarp: bool | None = None) -> ReplayReport:
     """Replays one run of a flight log; defaults (frames folder, model, calibration, threads,
-    controller settings) come from the run's start line."""
+    controller settings, attitude compensation) come from the run's start line."""
     from homing.deploy.engine import InferenceEngine, ModelError
 
     where = str(log)
@@ -246,7 +249,11 @@ def replay_log(log: str | Path, frames: str | Path | None = None,
     except (CalibrationError, ModelError, ValueError) as e:
         raise ReplayError(str(e)) from None
     # the flight's own look (a log from before multi-gaze looks had one gaze)
-    pipeline = Pipeline(lens, engine, unwarp_lens=unwarp_lens, gazes=int(start.get("gazes", 1)))
+    # (a log from before the attitude-compensated unwarp unwarped level)
+    if attitude_unwarp is None:
+        attitude_unwarp = bool(start.get("attitude_unwarp", False))
+    pipeline = Pipeline(lens, engine, unwarp_lens=unwarp_lens, gazes=int(start.get("gazes", 1)),
+                        attitude_unwarp=attitude_unwarp)
     view = view_of_flight(start, memory, where)
     history = LookHistory()
     rows = []
@@ -261,7 +268,10 @@ def replay_log(log: str | Path, frames: str | Path | None = None,
                 image = FrameStore.load(frames, name)
             except HomingLogError as e:
                 raise ReplayError(str(e)) from None
-            replayed = replay_look(pipeline, image, rec, history, cfg, view)
+            try:
+                replayed = replay_look(pipeline, image, rec, history, cfg, view)
+            except ValueError as e:   # a bad roll_rad / pitch_rad
+                raise ReplayError(f"{where} look {i}: {e}") from None
             diff, same = compare(original, replayed, tolerance_deg)
         rows.append(ReplayRow(i, int(rec.get("step", 0)), name, original, replayed, diff,
                               same))
@@ -360,6 +370,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tolerance-deg", type=float, default=0.0,
                    help="count angles within this as the same (0: exactly)")
     p.add_argument("--differences", action="store_true", help="list only differing looks")
+    p.add_argument("--attitude-unwarp", dest="attitude_unwarp", action="store_const",
+                   const=True, default=None,
+                   help="compensate each look's recorded roll and pitch (default: as the "
+                        "flight did)")
+    p.add_argument("--no-attitude-unwarp", dest="attitude_unwarp", action="store_const",
+                   const=False, help="unwarp level (default: as the flight did)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="also write the per-look comparison and summary as JSON")
 
@@ -370,7 +386,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = replay_log(args.log, args.frames, args.model, args.calib, run=args.run,
                             threads=args.threads, min_confidence=args.min_confidence,
-                            tolerance_deg=args.tolerance_deg, memory=args.memory)
+                            tolerance_deg=args.tolerance_deg, memory=args.memory,
+                            attitude_unwarp=args.attitude_unwarp)
     except (ReplayError, ValueError) as e:
         raise UsageError(str(e)) from None
     print(format_report(report, args.differences))

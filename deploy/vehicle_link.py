@@ -26,6 +26,9 @@ class TelemetryLike(Protocol):
     origin_known: bool
     position_age_s: float
     link_ok: bool
+    roll_rad: float | None       # ATTITUDE (right wing down +, nose up +); None until heard
+    pitch_rad: float | None
+    attitudes: tuple[tuple[float, float, float], ...]   # recent (t_s, roll, pitch), oldest first
 
 
 class PoseTelemetry(Protocol):

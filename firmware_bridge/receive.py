@@ -23,6 +23,7 @@ Message = mavlink2.MAVLink_message
 # A time_boot_ms that goes back by more than this means the autopilot rebooted.
 REBOOT_BACKSTEP_MS = 1000
 STATUS_TEXTS_KEPT = 20
+ATTITUDES_KEPT = 40   # 2 s of ATTITUDE at the 20 Hz the bridge asks for
 
 
 def new_parser() -> mavlink2.MAVLink:
@@ -118,6 +119,12 @@ class _State:
     east_m_s: float | None = None
     down_m_s: float | None = None
     yaw_rad: float | None = None
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+    # (arrival t_s, roll, pitch) of the last ATTITUDE messages: the attitude at a frame's
+    # capture time is interpolated from them (deploy/attitude.py)
+    attitudes: deque[tuple[float, float, float]] = field(
+        default_factory=lambda: deque(maxlen=ATTITUDES_KEPT))
     origin_known: bool = False
     heartbeat_t_s: float | None = None
     position_t_s: float | None = None
@@ -165,6 +172,13 @@ class TelemetryCache:
             elif kind == "ATTITUDE":
                 self._boot_time(int(msg.time_boot_ms), up)
                 s.yaw_rad = _f(msg.yaw) if math.isfinite(msg.yaw) else None
+                roll, pitch = _f(msg.roll), _f(msg.pitch)
+                if math.isfinite(roll) and math.isfinite(pitch):
+                    s.roll_rad, s.pitch_rad = roll, pitch
+                    s.attitudes.append((now, roll, pitch))
+                else:
+                    s.roll_rad = s.pitch_rad = None
+                    s.attitudes.clear()   # never interpolate across an unknown attitude
                 s.attitude_t_s = now
             elif kind == "GPS_GLOBAL_ORIGIN":
                 s.origin_known = True
@@ -235,6 +249,7 @@ class TelemetryCache:
                 base_mode=s.base_mode, system_status=s.system_status, armed=s.armed,
                 north_m=s.north_m, east_m=s.east_m, down_m=s.down_m, north_m_s=s.north_m_s,
                 east_m_s=s.east_m_s, down_m_s=s.down_m_s, yaw_rad=s.yaw_rad,
+                roll_rad=s.roll_rad, pitch_rad=s.pitch_rad, attitudes=tuple(s.attitudes),
                 origin_known=s.origin_known, heartbeat_t_s=s.heartbeat_t_s,
                 position_t_s=s.position_t_s, attitude_t_s=s.attitude_t_s,
                 heard_t_s=s.heard_t_s, heartbeat_age_s=age(s.heartbeat_t_s),

@@ -278,6 +278,11 @@ class Telemetry:
     bad_data: int = 0
     ignored_other_peers: int = 0    # udpin: datagrams from an address that is not the peer
     udp_peer: str | None = None     # udpin: "HOST:PORT" the link hears and answers (None: none)
+    # ATTITUDE's roll (right wing down +) and pitch (nose up +), radians; None until heard
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+    # the last ATTITUDEs as (arrival t_s, roll_rad, pitch_rad), oldest first (about 2 s)
+    attitudes: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def position_known(self) -> bool:

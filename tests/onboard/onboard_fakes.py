@@ -19,6 +19,9 @@ class Tel:
     origin_known: bool = True
     position_age_s: float = 0.05
     link_ok: bool = True
+    roll_rad: float | None = 0.0
+    pitch_rad: float | None = 0.0
+    attitudes: tuple[tuple[float, float, float], ...] = ()
     # what the recorder reads (vehicle_link.PoseTelemetry)
     t_s: float = 0.0
     position_t_s: float | None = None
