@@ -78,11 +78,15 @@ class RemapMaps:
     def of(cls, map_x: NDArray, map_y: NDArray, width_px: int, height_px: int,
            window: tuple[slice, slice] | None = None) -> RemapMaps:
         """From float maps; `window` (one that holds every tap) saves finding it."""
+        if window is not None:
+            # shifting the float maps by whole pixels is exact, and 10x cheaper than
+            # shifting the int16 ones (numpy's broadcast over their pairs)
+            map1, map2 = cv2.convertMaps(map_x - np.float32(window[1].start),
+                                         map_y - np.float32(window[0].start), cv2.CV_16SC2)
+            return cls(map1, map2, window)
         map1, map2 = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
-        if window is None:
-            window, _ = tap_window(map1, width_px, height_px)
-        origin = np.array([window[1].start, window[0].start], np.int16)
-        return cls(map1 - origin, map2, window)
+        window, origin = tap_window(map1, width_px, height_px)
+        return cls(map1 - np.array(origin, np.int16), map2, window)
 
 
 @dataclass
@@ -180,7 +184,10 @@ class _TiltGrid:
     def maps(self, lens: LensModel, roll_rad: float, pitch_rad: float
              ) -> tuple[NDArray, NDArray]:
         turn = level_from_camera(roll_rad, pitch_rad, math.radians(lens.yaw_offset_deg))
-        turned = np.tensordot(turn.T, self.vectors, axes=1)
+        # 3 x 3 by hand: a BLAS call would wake its thread pool for 9 multiply-adds a node
+        v = self.vectors
+        turned = np.stack([turn[0, i] * v[0] + turn[1, i] * v[1] + turn[2, i] * v[2]
+                           for i in range(3)])
         # upsampled before the rim's clamp (a kink) is applied per pixel
         nodes = np.dstack(lens.polar_from_camera_vector(turned)).astype(np.float32)
         up = cv2.remap(nodes, self.up_x, self.up_y, cv2.INTER_LINEAR,
