@@ -28,10 +28,10 @@ horizon into a sine wave across the panorama (5 degrees of tilt: the network's e
 (gaze-relative azimuth, elevation), the raw pixel that sees it through the tilted camera
 (conventions.level_from_camera; rows beyond the mirror's reach repeat its rim). The raw pixel
 is a smooth function of the panorama pixel (no seam: x and y, not an angle), so the rays are
-turned exactly on a grid every TILT_GRID_STEP rows and columns and bilinearly upsampled by one
-cv2.remap whose fractions (k / 4) the remap's 1/32 table holds exactly: within 0.02 px of
-turning every pixel's ray (tests/world/test_attitude_unwarp.py), about a thirteenth of its
-cost: 7 ms of CPU, 11 ms wall on a loaded 2-core machine, built per look, no cache (bench:
+turned exactly on a grid every TILT_GRID_STEP rows and columns and bilinearly upsampled by an
+exact 4-fold cv2.resize (nodes where its pixel centres fall), the rims' clamp after: within
+0.02 px of turning every pixel's ray (tests/world/test_attitude_unwarp.py) at a sixteenth of
+its time, about 4 ms of CPU at 1080 px, built per look with no cache (bench:
 unwarp_1080_attitude_maps_ms). Zero roll and pitch return the level maps themselves.
 """
 
@@ -154,32 +154,26 @@ class Unwarper:
 
 @dataclass(frozen=True)
 class _TiltGrid:
-    """The panorama's level rays on nodes every TILT_GRID_STEP rows and columns (the last row
-    and a column at 360 degrees included, so every pixel lies in a cell), and the constant
-    remap that upsamples node values bilinearly onto every pixel."""
+    """The panorama's level rays on nodes every TILT_GRID_STEP rows and columns, placed where
+    cv2.resize's pixel centres put them (node j at pixel k * j - 0.5 of a canvas cropped by
+    2: (i + 0.5) / k - 0.5 of canvas pixel i = y + 2 is (y + 0.5) / k), reaching past the
+    last row and past 360 degrees, so that an exact k-fold resize is bilinear upsampling."""
 
     vectors: NDArray      # (3, node rows, node cols)
-    up_x: NDArray         # (rows, cols) float32: each pixel's fractional node column
-    up_y: NDArray
+    shape: tuple[int, int]  # the panorama's (rows, cols)
     window: tuple[slice, slice]  # holds every tap: they all lie on the mirror (clamped)
 
     @classmethod
     def of(cls, lens: LensModel) -> _TiltGrid:
         rows, cols, k = lens.output_rows, lens.output_cols, TILT_GRID_STEP
-        node_rows = np.arange(0, rows - 1 + k, k).clip(max=rows - 1)
-        node_cols = np.arange(0, cols + k, k)  # a node at (or past) 360 degrees
+        node_rows = k * np.arange(-(-(rows + 0.5) // k) + 1) - 0.5
+        node_cols = k * np.arange(-(-(cols + 0.5) // k) + 1) - 0.5
         els = lens.panorama_elevations_rad()
-        el_step = float(els[1] - els[0])
-        el = els[0] + node_rows * el_step
-        az0 = float(lens.panorama_azimuths_rad()[0])
-        az = az0 + node_cols * (2.0 * math.pi / cols)
+        el = els[0] + node_rows * float(els[1] - els[0])   # beyond the range: extrapolated
+        az = float(lens.panorama_azimuths_rad()[0]) + node_cols * (2.0 * math.pi / cols)
         a, e = np.meshgrid(az, el)
         vectors = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), -np.sin(e)])
-        # a clipped last row node repeats it; its pixels then interpolate within that cell
-        row_pos = np.interp(np.arange(rows), node_rows, np.arange(len(node_rows)))
-        col_pos = np.arange(cols) / k
-        up_x, up_y = np.meshgrid(col_pos.astype(np.float32), row_pos.astype(np.float32))
-        return cls(vectors, up_x, up_y, mirror_window(lens))
+        return cls(vectors, (rows, cols), mirror_window(lens))
 
     def maps(self, lens: LensModel, roll_rad: float, pitch_rad: float
              ) -> tuple[NDArray, NDArray]:
@@ -188,12 +182,15 @@ class _TiltGrid:
         v = self.vectors
         turned = np.stack([turn[0, i] * v[0] + turn[1, i] * v[1] + turn[2, i] * v[2]
                            for i in range(3)])
-        # upsampled before the rim's clamp (a kink) is applied per pixel
-        nodes = np.dstack(lens.polar_from_camera_vector(turned)).astype(np.float32)
-        up = cv2.remap(nodes, self.up_x, self.up_y, cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
-        x, y = lens.pixel_from_polar(up[..., 0], up[..., 1], up[..., 2])
-        return x.astype(np.float32), y.astype(np.float32)
+        k, (rows, cols) = TILT_GRID_STEP, self.shape
+        size = (k * v.shape[2], k * v.shape[1])
+        crop = np.s_[2:2 + rows, 2:2 + cols]
+        # upsampled before the rims' clamp (a kink) is applied per pixel
+        up = [cv2.resize(np.ascontiguousarray(c, np.float32), size,
+                         interpolation=cv2.INTER_LINEAR)[crop]
+              for c in lens.polar_from_camera_vector(turned)]
+        x, y = lens.pixel_from_polar(*up)
+        return x.astype(np.float32, copy=False), y.astype(np.float32, copy=False)
 
 
 def mirror_window(lens: LensModel) -> tuple[slice, slice]:
