@@ -53,12 +53,12 @@ def test_a_compensated_tilted_frame_matches_the_level_panorama(
     c_comp = _corr(compensated[inner], level[inner])
     c_none = _corr(unwarp(tilted_raw)[inner], level[inner])
     c_wrong = _corr(unwarp(tilted_raw, -roll, -pitch)[inner], level[inner])
-    assert c_comp > 0.97, (c_comp, c_none)
-    assert c_comp - c_none > 0.15 and c_none > c_wrong
+    assert c_comp > 0.98, (c_comp, c_none)   # measured 0.994 against 0.59-0.64
+    assert c_comp - c_none > 0.3 and c_none > c_wrong
     # and swapping roll for pitch (a mount or axis mix-up) is no compensation either
     if roll_deg == 0 or pitch_deg == 0:
         c_swap = _corr(unwarp(tilted_raw, pitch, roll)[inner], level[inner])
-        assert c_comp - c_swap > 0.15
+        assert c_comp - c_swap > 0.3
 
 
 def test_the_horizon_of_a_tilted_frame_comes_back_level(forest: World, renderer: Renderer
