@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 from homing.deploy.conventions import level_from_camera
 from homing.deploy.lens import LensModel
 
-TILT_GRID_STEP: Final = 4  # tilted maps: rays turned exactly every 4th row and column
+TILT_GRID_STEP: Final = 4  # tilted maps: rays turned exactly every 4th row and column (even)
 
 
 class FrameError(ValueError):
@@ -156,8 +156,9 @@ class Unwarper:
 class _TiltGrid:
     """The panorama's level rays on nodes every TILT_GRID_STEP rows and columns, placed where
     cv2.resize's pixel centres put them (node j at pixel k * j - 0.5 of a canvas cropped by
-    2: (i + 0.5) / k - 0.5 of canvas pixel i = y + 2 is (y + 0.5) / k), reaching past the
-    last row and past 360 degrees, so that an exact k-fold resize is bilinear upsampling."""
+    k / 2: (i + 0.5) / k - 0.5 of canvas pixel i = y + k / 2 is (y + 0.5) / k; k even),
+    reaching past the last row and past 360 degrees, so that an exact k-fold resize is
+    bilinear upsampling."""
 
     vectors: NDArray      # (3, node rows, node cols)
     shape: tuple[int, int]  # the panorama's (rows, cols)
@@ -184,7 +185,8 @@ class _TiltGrid:
                            for i in range(3)])
         k, (rows, cols) = TILT_GRID_STEP, self.shape
         size = (k * v.shape[2], k * v.shape[1])
-        crop = np.s_[2:2 + rows, 2:2 + cols]
+        o = k // 2   # canvas pixel y + k/2 samples node coordinate (y + 0.5) / k
+        crop = np.s_[o:o + rows, o:o + cols]
         # upsampled before the rims' clamp (a kink) is applied per pixel
         up = [cv2.resize(np.ascontiguousarray(c, np.float32), size,
                          interpolation=cv2.INTER_LINEAR)[crop]

@@ -257,3 +257,26 @@ def test_recorded_flight_cut_by_sigkill_trains(sitl, pilot, tmp_path: Path) -> N
                        "--epochs", "1", "--quiet"], tmp_path, 120)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "run" / "model.pt").exists()
+
+
+def test_homes_with_a_tilting_camera_compensating_its_attitude(small_model, tmp_path: Path
+                                                               ) -> None:
+    """`homing-sitl run --camera-attitude` (the camera tilts with the vehicle) and
+    homing-onboard's default attitude-compensated unwarp, from takeoff: home, every look
+    logged with the roll and pitch at its capture time, and unwarped through the tilted maps."""
+    start = (NEST_ENU[0] + START_OFFSET_EN[0], NEST_ENU[1] + START_OFFSET_EN[1])
+    log = tmp_path / "homing.jsonl"
+    with SitlProcess("--camera-attitude", world=WORLD, seed=SEED, start=start,
+                     camera_size=SIZE) as s:
+        proc = _onboard(s, small_model, log, "--takeoff", str(ALT_M), "--max-steps", "40")
+        code, err = finish(proc, 150)
+        end = truth(s)[-1]
+    records = read_log(log)
+    assert records[0]["event"] == "start" and records[0]["attitude_unwarp"] is True
+    assert code == 0 and records[-1]["outcome"] == "arrived", err[-2000:]
+    assert _distance_to_nest(end) < 0.75, (records[-1], end)
+    looks = [r for r in records if r["event"] == "step" and r.get("predicted_rad") is not None]
+    assert len(looks) >= 5
+    assert all(math.isfinite(r["roll_rad"]) and abs(r["roll_rad"]) < 0.2 for r in looks)
+    tilted = [r for r in looks if (r["roll_rad"], r["pitch_rad"]) != (0.0, 0.0)]
+    assert tilted and all("maps" in r["timings_ms"] for r in tilted)
