@@ -141,3 +141,25 @@ def test_gaze_adds_the_mounting_offset() -> None:
 def test_fractional_rolls_are_refused() -> None:
     with pytest.raises(ValueError, match="whole degrees"):
         cv.roll_gaze(np.zeros((2, 1800)), 1.5)  # type: ignore[arg-type]
+
+
+def test_level_from_camera_by_hand() -> None:
+    """Camera frame (forward, right, down) -> level frame at the gaze. Nose up by t: the
+    body's forward axis points t above the horizon; right wing down by t: its right axis
+    points t below it. With the camera mounted m to the right, its forward axis is the body's
+    direction m: its pitch share is cos(m) t, its roll share sin(m) t."""
+    from homing.deploy.conventions import level_from_camera
+
+    t = math.radians(5.0)
+    up = level_from_camera(0.0, t, 0.0) @ np.array([1.0, 0.0, 0.0])
+    assert up == pytest.approx([math.cos(t), 0.0, -math.sin(t)])          # down < 0: up
+    right = level_from_camera(t, 0.0, 0.0) @ np.array([0.0, 1.0, 0.0])
+    assert right == pytest.approx([0.0, math.cos(t), math.sin(t)])        # down > 0
+    m = math.radians(90.0)   # camera looks along the right wing: roll tips its gaze down
+    gaze = level_from_camera(t, 0.0, m) @ np.array([1.0, 0.0, 0.0])
+    assert gaze == pytest.approx([math.cos(t), 0.0, math.sin(t)])
+    gaze = level_from_camera(0.0, t, m) @ np.array([1.0, 0.0, 0.0])       # pitch: sideways
+    assert gaze == pytest.approx([1.0, 0.0, 0.0])
+    assert level_from_camera(0.0, 0.0, 0.7) == pytest.approx(np.eye(3))
+    r = level_from_camera(0.03, -0.05, 0.4)
+    assert r @ r.T == pytest.approx(np.eye(3)) and np.linalg.det(r) == pytest.approx(1.0)
