@@ -17,7 +17,7 @@ import numpy as np
 
 from homing.deploy.conventions import homing_step
 from homing.deploy.pipeline import Look
-from homing.deploy.refine import ViewHoming, decide_by_view
+from homing.deploy.refine import NestFix, ViewHoming, decide_by_view
 from homing.deploy.vehicle_link import TelemetryLike
 
 GUIDED: Final = "GUIDED"
@@ -170,11 +170,13 @@ ARRIVED: Final = "arrived"
 
 @dataclass
 class LookHistory:
-    """The looks that count as arrival evidence, in order (positions in local NED)."""
+    """The looks that count as arrival evidence, in order (positions in local NED); homing by
+    view: the last look's nest fix when it was near home (refine.NestFix)."""
 
     points_ne: list[tuple[float, float]] = field(default_factory=list)
     bearings_rad: list[float] = field(default_factory=list)
     confidences: list[float] = field(default_factory=list)
+    nest_fix: NestFix | None = None
 
 
 @dataclass(frozen=True)
@@ -206,7 +208,7 @@ def decide_look(look: Look, north_m: float, east_m: float, history: LookHistory,
     `homing-onboard replay` both decide here, so a replay with the same model reproduces the
     flight's decisions exactly."""
     if view is not None:
-        return decide_look_by_view(look, north_m, east_m, cfg, origin_ne, view)
+        return decide_look_by_view(look, north_m, east_m, cfg, origin_ne, view, history)
     reason = look_refusal(look, cfg.min_confidence)
     if reason is None or "low confidence" in reason:
         history.points_ne.append((north_m, east_m))
@@ -223,23 +225,28 @@ def decide_look(look: Look, north_m: float, east_m: float, history: LookHistory,
 
 
 def decide_look_by_view(look: Look, north_m: float, east_m: float, cfg: LookRules,
-                        origin_ne: tuple[float, float] | None, view: ViewHoming
-                        ) -> LookDecision:
+                        origin_ne: tuple[float, float] | None, view: ViewHoming,
+                        history: LookHistory | None = None) -> LookDecision:
     """Homing by view (refine.py): home when the look matches the nest view closely enough or
-    localises at the nest, a straight step to the nest from where it localises near home, and
-    farther out the network's bearing with an adaptive step. A look below --min-confidence
-    does not hold: near home the network's confidence collapses by design and the views
-    decide; farther out the best-matching stored view's home direction stands in."""
+    two looks with opposite gazes localise it at the nest, a straight step to the nest from
+    where it localises near home, and farther out the network's bearing (perfect memory:
+    the best match's) with an adaptive step. A look below --min-confidence does not hold:
+    near home the network's confidence collapses by design and the views decide; farther
+    out the best-matching stored view's home direction stands in. `history` keeps the last
+    near-home look's nest fix (None: no pairing)."""
     if look.panorama is None:
         raise ValueError("homing by view needs the look's panorama")
     reason = look_refusal(look, cfg.min_confidence)
     if reason and "low confidence" not in reason:
         return LookDecision(HOLD, reason, None, None)
     d = decide_by_view(view, look.panorama, (north_m, east_m), look.gaze_yaw_rad,
-                       look.relative_rad, cfg.step_m, origin_ne, confident=reason is None)
+                       look.relative_rad, cfg.step_m, origin_ne, confident=reason is None,
+                       last_fix=None if history is None else history.nest_fix)
+    if history is not None:
+        history.nest_fix = d.fix
     evidence = {"mode": d.mode, **d.evidence}
     if d.arrived:
-        where = ("localised at the nest" if "nest_offset_n_m" in d.evidence else
+        where = ("localised at the nest, twice" if "nest_offset_n_m" in d.evidence else
                  f"nest difference {d.nest_ratio:.2f} x its 1 m value")
         return LookDecision(ARRIVED, None, f"home by view: {where}", None, evidence)
     return LookDecision(STEP, None, None, StepPlan(d.yaw_rad, d.target_ne[0], d.target_ne[1]),

@@ -20,7 +20,7 @@ from homing.deploy.conventions import DEFAULT_STEP_M
 from homing.deploy.decisions import ArrivalTest
 from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.cli import UsageError
-from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
+from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError, load_view_memory
 from homing.deploy.lens import LensModel
 from homing.deploy.refine import ViewHoming
 from homing.deploy.status import parse_address
@@ -72,14 +72,16 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
                    help="a fixed homing step length (default 0.25 m; homing by view adapts "
                         "the step to the view's distance from home unless this is given)")
     p.add_argument("--method", choices=METHODS, default=None,
-                   help="view: the network's bearing far from home, the nest view's "
-                        "difference near it and for arrival (needs --memory; the default "
-                        "with it); network: the network's bearing and arrival test (the "
-                        "default without --memory); paper: the paper's method, one gaze and "
-                        "fixed 0.25 m steps")
+                   help="view: the network's bearing far from home, the stored views near "
+                        "it and for arrival (needs --memory; the default with it); "
+                        "perfect-memory: as view, but far out the best-matching stored "
+                        "view's home direction instead of the network's (needs --memory); "
+                        "network: the network's bearing and arrival test (the default "
+                        "without --memory); paper: the paper's method, one gaze and fixed "
+                        "0.25 m steps")
     p.add_argument("--memory", type=Path, default=None, metavar="NPZ",
                    help="the learning flight's views (homing-onboard memory FLIGHT --out "
-                        "memory.npz), for --method view")
+                        "memory.npz), for --method view or perfect-memory")
     p.add_argument("--max-steps", type=int, default=200, help="stop after N steps (200)")
     p.add_argument("--on-arrival", choices=("loiter", "land"), default="loiter",
                    help="what to do at home (loiter)")
@@ -161,13 +163,23 @@ def controller_config(args: argparse.Namespace) -> ControllerConfig:
 PAPER: Final = "paper"
 NETWORK: Final = "network"
 VIEW: Final = "view"
-METHODS: Final = (VIEW, NETWORK, PAPER)
+PERFECT_MEMORY: Final = "perfect-memory"    # issue 19: the best match's direction far out
+METHODS: Final = (VIEW, PERFECT_MEMORY, NETWORK, PAPER)
+MEMORY_METHODS: Final = (VIEW, PERFECT_MEMORY)  # the methods that home with a view memory
 
 
 @dataclass(frozen=True)
 class Method:
-    name: str                       # VIEW, NETWORK or PAPER
-    view: ViewHoming | None         # VIEW: the memory, its scale and the rules
+    name: str                       # one of METHODS
+    view: ViewHoming | None         # MEMORY_METHODS: the memory, its scale and the rules
+
+
+def view_homing(memory: ViewMemory, method: str, adaptive_step: bool = True) -> ViewHoming:
+    """The rules of a method that homes with a view memory (MEMORY_METHODS)."""
+    if method not in MEMORY_METHODS:
+        raise ValueError(f"--method {method} does not home with a view memory")
+    return ViewHoming.from_memory(memory, adaptive_step=adaptive_step,
+                                  far_by_memory=method == PERFECT_MEMORY)
 
 
 def homing_method(args: argparse.Namespace, lens: LensModel) -> Method:
@@ -177,12 +189,13 @@ def homing_method(args: argparse.Namespace, lens: LensModel) -> Method:
         if args.gazes != 1 or args.step_m not in (None, DEFAULT_STEP_M):
             raise UsageError("--method paper: one gaze and 0.25 m steps (drop --gazes/--step-m)")
         return Method(name, None)
-    if name != VIEW:
+    if name not in MEMORY_METHODS:
         if args.memory is not None:
-            raise UsageError(f"--memory is for --method view, not --method {name}")
+            raise UsageError(f"--memory is for --method view or perfect-memory, not --method "
+                             f"{name}")
         return Method(name, None)
     if args.memory is None:
-        raise UsageError("--method view needs --memory (homing-onboard memory FLIGHT --out "
+        raise UsageError(f"--method {name} needs --memory (homing-onboard memory FLIGHT --out "
                          "memory.npz)")
     try:
         memory = load_view_memory(args.memory)
@@ -190,7 +203,7 @@ def homing_method(args: argparse.Namespace, lens: LensModel) -> Method:
             raise UsageError(f"--memory {args.memory}: made with calibration "
                              f"{memory.calibration_hash[:12]}, not {args.calib}'s "
                              f"{calibration_hash(lens)[:12]}")
-        return Method(name, ViewHoming.from_memory(memory, adaptive_step=args.step_m is None))
+        return Method(name, view_homing(memory, name, adaptive_step=args.step_m is None))
     except ViewMemoryError as e:
         raise UsageError(str(e)) from None
 

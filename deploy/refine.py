@@ -109,36 +109,88 @@ def difference_profile(memory: ViewMemory, max_r_m: float = 2.0, bin_m: float = 
     return DifferenceProfile(np.asarray(centres), np.maximum.accumulate(np.asarray(medians)))
 
 
+@dataclass(frozen=True)
+class Localised:
+    """Where a look was taken relative to the nest (north, east), the fit's RMS residual
+    (in correlation units), and the look's light factor: how much the light scaled its
+    correlations with the stored views (1: the learning flight's light)."""
+
+    offset_ne: NDArray[np.float64]
+    rms: float
+    factor: float
+
+
+def correlation(difference: NDArray | float) -> NDArray[np.float64]:
+    """A normalised code's RMS difference as a correlation: |a - b|^2 / n = 2 (1 - corr)."""
+    return 1.0 - np.square(np.asarray(difference, dtype=np.float64)) / 2.0
+
+
 def localise(code: NDArray, memory: ViewMemory, anchors: NDArray, profile: DifferenceProfile,
              search_m: float = 1.5, coarse_m: float = 0.1, fine_m: float = 0.02,
-             anchor_refs: References | None = None) -> tuple[NDArray[np.float64], float]:
-    """Where the look was taken, relative to the nest (north, east): the point whose
-    distances to the anchor views best explain the look's differences to them, through the
-    profile plus one offset per look (a changed light or a noisier camera raises them all).
-    A coarse grid over +-search_m, then a fine one around its best point; (point, rms)."""
+             anchor_refs: References | None = None) -> Localised:
+    """Where the look was taken: the point whose distances to the anchor views best explain
+    the look's differences to them, through the profile and one light factor per look. A
+    changed light (a moved sun, an overcast sky) scales every correlation of the look with
+    the stored views alike, corr = factor * corr_profile(r): measured on forest seed 1, at
+    the nest and 0.5 m out the factor is 0.83 under `field` and `evening` and 0.90 under
+    `overcast`, and an additive offset on the differences misplaced a look at the nest by
+    1.2 m (field) where this model misplaces it by 0.15 m (docs/homing.md). A coarse grid
+    over +-search_m, then a fine one around its best point."""
     _, diffs = best_turn(ridf(code, memory.codes[anchors] if anchor_refs is None
                               else anchor_refs))
-    off = memory.offsets_ne_m[anchors]
+    return fit_position(diffs, memory.offsets_ne_m[anchors], profile, search_m, coarse_m,
+                        fine_m)
 
-    def best(centre: NDArray, half_m: float, step_m: float) -> tuple[NDArray, float]:
+
+def fit_position(diffs: NDArray, anchor_ne: NDArray, profile: DifferenceProfile,
+                 search_m: float = 1.5, coarse_m: float = 0.1, fine_m: float = 0.02
+                 ) -> Localised:
+    """`localise` on a look's differences to anchor views at `anchor_ne` (M x 2)."""
+    rho = correlation(diffs)
+    off = np.asarray(anchor_ne, dtype=np.float64)
+
+    def best(centre: NDArray, half_m: float, step_m: float) -> Localised:
         span = np.arange(-half_m, half_m + 1e-9, step_m)
         gn, ge = np.meshgrid(centre[0] + span, centre[1] + span, indexing="ij")
         cands = np.stack([gn.ravel(), ge.ravel()], axis=1)
         r = np.hypot(cands[:, None, 0] - off[None, :, 0], cands[:, None, 1] - off[None, :, 1])
-        resid = diffs[None, :] - profile.at(r)
-        cost = ((resid - resid.mean(axis=1, keepdims=True)) ** 2).mean(axis=1)
+        model = correlation(profile.at(r))
+        factor = (model * rho[None, :]).sum(axis=1) / np.maximum((model * model).sum(axis=1),
+                                                                 1e-12)
+        cost = ((rho[None, :] - factor[:, None] * model) ** 2).mean(axis=1)
         i = int(np.argmin(cost))
-        return cands[i], float(np.sqrt(cost[i]))
+        return Localised(cands[i], float(np.sqrt(cost[i])), float(factor[i]))
 
-    rough, _ = best(np.zeros(2), search_m, coarse_m)
-    return best(rough, coarse_m, fine_m)
+    return best(best(np.zeros(2), search_m, coarse_m).offset_ne, coarse_m, fine_m)
+
+
+def light_corrected_ratio(nest_diff: float, factor: float, d1: float) -> float:
+    """The nest difference with the look's light factor taken out, in units of D1: what it
+    would have been under the learning flight's light (0 when the factor explains it all)."""
+    rho = float(correlation(nest_diff)) / max(factor, 1e-6)
+    return math.sqrt(max(0.0, 2.0 * (1.0 - rho))) / d1
+
+
+@dataclass(frozen=True)
+class NestFix:
+    """A near-home look's estimate of the nest in the local frame, and the gaze it was seen
+    at. A camera whose annulus centre is off by a few pixels (`field`: 3.6 px of 1080)
+    shifts every look's position by the same vector in the body frame (0.16 m on seed 1),
+    so two fixes seen with opposite gazes average it out."""
+
+    gaze_yaw_rad: float
+    nest_ne: tuple[float, float]
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     arrive_ratio: float = 0.33      # nest ratio at most this: home
     near_ratio: float = 0.7         # nest ratio at most this: localise against the views
-    arrive_m: float = 0.08          # a localised position this close to the nest: home
+    arrive_m: float = 0.08          # a paired nest fix this close: home
+    near_match_m: float = 0.75      # or the best match this close and the light-corrected
+                                    # nest ratio at most near_ratio: localise
+    pair_turn_deg: float = 135.0    # two nest fixes pair when their gazes differ this much
+    pair_agree_m: float = 0.4       # ... and agree this closely (twice a decentred shift)
     max_near_step_m: float = 0.5
     anchor_radius_m: float = 1.5    # the stored views a look is localised against
     nest_view_m: float = 0.1        # the memory must hold a view this close to the nest
@@ -150,7 +202,9 @@ class RefineConfig:
             raise ValueError(f"refine: need 0 < arrive_ratio < near_ratio, got "
                              f"{self.arrive_ratio}, {self.near_ratio}")
         if not (self.arrive_m > 0 and self.max_near_step_m > 0 and self.anchor_radius_m > 0
-                and 0 < self.far_fraction <= 1 and self.max_far_step_m > 0):
+                and 0 < self.far_fraction <= 1 and self.max_far_step_m > 0
+                and self.near_match_m >= 0 and 0 < self.pair_turn_deg <= 180
+                and self.pair_agree_m > 0):
             raise ValueError("refine: distances and fractions must be positive")
 
 
@@ -164,6 +218,7 @@ class ViewHoming:
     profile: DifferenceProfile
     config: RefineConfig = field(default_factory=lambda: RefineConfig())
     adaptive_step: bool = True     # False: the fixed --step-m far from home
+    far_by_memory: bool = False    # far out the best match's home direction, not the network's
     # the codes prepared once (every look compares with them)
     refs: References = field(init=False, repr=False)
     nest_ref: References = field(init=False, repr=False)
@@ -177,7 +232,7 @@ class ViewHoming:
 
     @classmethod
     def from_memory(cls, memory: ViewMemory, config: RefineConfig | None = None,
-                    adaptive_step: bool = True) -> ViewHoming:
+                    adaptive_step: bool = True, far_by_memory: bool = False) -> ViewHoming:
         cfg = config or RefineConfig()
         if not memory.distances_m[memory.nest_index()] <= cfg.nest_view_m:
             raise ViewMemoryError(f"view memory: its view nearest the nest is "
@@ -189,7 +244,7 @@ class ViewHoming:
                                   f"{cfg.anchor_radius_m} m of the nest; localising needs 3")
         profile = difference_profile(memory, anchors=anchors)
         return cls(memory, calibrate(memory, profile=profile), anchors, profile, cfg,
-                   adaptive_step)
+                   adaptive_step, far_by_memory)
 
 
 @dataclass(frozen=True)
@@ -200,48 +255,79 @@ class ViewDecision:
     mode: str                  # "network", "memory", "localised" or "arrived"
     nest_ratio: float
     evidence: dict[str, float]
+    fix: NestFix | None = None  # a near-home look's nest fix (the next look pairs with it)
 
 
 def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, float],
                    gaze_yaw_rad: float, relative_rad: float, step_m: float,
-                   origin_ne: tuple[float, float] | None = None, confident: bool = True
-                   ) -> ViewDecision:
+                   origin_ne: tuple[float, float] | None = None, confident: bool = True,
+                   last_fix: NestFix | None = None) -> ViewDecision:
     """One look's decision (module docstring). The look was taken at `here_ne` (local NED
     estimate); a step starts at `origin_ne` (decisions.step_origin's choice; None: here).
     `confident`: the network's answer passed --min-confidence; when it did not, far from home
     the best-matching stored view's home direction stands in for it ("memory"), so that a
-    vehicle parked where the network is unsure does not hold for ever."""
+    vehicle parked where the network is unsure does not hold for ever. `last_fix`: the
+    previous look's nest fix, if it was near home."""
     cfg = view.config
     code = view_code(panorama)
-    ratio = nest_difference(code, view.memory, view.nest_ref) / view.calibration.d1
-    start = np.asarray(here_ne if origin_ne is None else origin_ne, dtype=np.float64)
+    nest_diff = nest_difference(code, view.memory, view.nest_ref)
+    ratio = nest_diff / view.calibration.d1
+    here = np.asarray(here_ne, dtype=np.float64)
+    start = here if origin_ne is None else np.asarray(origin_ne, dtype=np.float64)
     evidence: dict[str, float] = {"nest_ratio": round(ratio, 4)}
-    if ratio <= cfg.arrive_ratio:
-        return ViewDecision(True, gaze_yaw_rad, (float(here_ne[0]), float(here_ne[1])),
-                            "arrived", ratio, evidence)
-    if ratio <= cfg.near_ratio:
-        est, rms = localise(code, view.memory, view.anchors, view.profile,
-                            anchor_refs=view.anchor_refs)
-        dist = float(np.hypot(*est))
-        evidence.update(nest_offset_n_m=round(float(est[0]), 3),
-                        nest_offset_e_m=round(float(est[1]), 3), localise_rms=round(rms, 4))
-        if dist <= cfg.arrive_m:
-            return ViewDecision(True, gaze_yaw_rad, (float(here_ne[0]), float(here_ne[1])),
-                                "arrived", ratio, evidence)
-        yaw, length, mode = math.atan2(-est[1], -est[0]), min(dist, cfg.max_near_step_m), \
-            "localised"
-    else:
-        yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
-        if view.adaptive_step or not confident:
-            match = best_match(code, view.memory, view.refs)
-            evidence["match_distance_m"] = round(match.distance_m, 3)
-            if not confident:
-                yaw, mode = float(cv.wrap_angle(gaze_yaw_rad + match.relative_rad)), "memory"
-            if view.adaptive_step:
-                length = float(np.clip(cfg.far_fraction * match.distance_m, step_m,
-                                       cfg.max_far_step_m))
+    if ratio <= cfg.arrive_ratio:    # a changed light only raises it: never a false arrival
+        return ViewDecision(True, gaze_yaw_rad, (float(here[0]), float(here[1])), "arrived",
+                            ratio, evidence)
+    match = best_match(code, view.memory, view.refs)
+    evidence["match_distance_m"] = round(match.distance_m, 3)
+    loc = None
+    if ratio <= cfg.near_ratio or match.distance_m <= cfg.near_match_m:
+        loc = localise(code, view.memory, view.anchors, view.profile,
+                       anchor_refs=view.anchor_refs)
+        light = light_corrected_ratio(nest_diff, loc.factor, view.calibration.d1)
+        evidence.update(light_factor=round(loc.factor, 4), nest_ratio_light=round(light, 4))
+        if min(ratio, light) > cfg.near_ratio:
+            loc = None
+    if loc is not None:
+        return near_home(view, loc, here, start, gaze_yaw_rad, ratio, evidence, last_fix)
+    yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
+    if view.far_by_memory or not confident:
+        yaw, mode = float(cv.wrap_angle(gaze_yaw_rad + match.relative_rad)), "memory"
+    if view.adaptive_step:
+        length = float(np.clip(cfg.far_fraction * match.distance_m, step_m,
+                               cfg.max_far_step_m))
     target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
     return ViewDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
                         mode, ratio, evidence)
 
 
+def near_home(view: ViewHoming, loc: Localised, here: NDArray, start: NDArray,
+              gaze_yaw_rad: float, ratio: float, evidence: dict[str, float],
+              last_fix: NestFix | None) -> ViewDecision:
+    """A localised look: its nest fix, averaged with the previous look's when that was seen
+    with the opposite gaze (a decentred camera's body-frame shift cancels); home when a
+    paired fix lies within arrive_m. Otherwise a step towards the fix with the gaze turned
+    round, so that the next look pairs with this one."""
+    cfg = view.config
+    fix = NestFix(gaze_yaw_rad, (float(here[0] - loc.offset_ne[0]),
+                                 float(here[1] - loc.offset_ne[1])))
+    nest = np.asarray(fix.nest_ne)
+    paired = False
+    if last_fix is not None:
+        turn = abs(math.degrees(float(cv.wrap_angle(gaze_yaw_rad - last_fix.gaze_yaw_rad))))
+        other = np.asarray(last_fix.nest_ne)
+        if turn >= cfg.pair_turn_deg and float(np.hypot(*(other - nest))) <= cfg.pair_agree_m:
+            nest, paired = (nest + other) / 2.0, True
+    to_nest = nest - here
+    dist = float(np.hypot(*to_nest))
+    evidence.update(nest_offset_n_m=round(float(-to_nest[0]), 3),
+                    nest_offset_e_m=round(float(-to_nest[1]), 3), paired=float(paired),
+                    localise_rms=round(loc.rms, 4))
+    if paired and dist <= cfg.arrive_m:
+        return ViewDecision(True, gaze_yaw_rad, (float(here[0]), float(here[1])), "arrived",
+                            ratio, evidence, fix)
+    heading = math.atan2(to_nest[1], to_nest[0])
+    target = start + min(dist, cfg.max_near_step_m) * np.array([math.cos(heading),
+                                                                math.sin(heading)])
+    return ViewDecision(False, float(cv.wrap_angle(gaze_yaw_rad + math.pi)),
+                        (float(target[0]), float(target[1])), "localised", ratio, evidence, fix)

@@ -40,6 +40,7 @@ from homing.deploy.formats.calib import CalibrationError, load_calibration
 from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.deploy.formats.homing_log import FrameStore, HomingLogError, read_log
 from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
+from homing.deploy.options import MEMORY_METHODS, view_homing
 from homing.deploy.pipeline import Pipeline
 from homing.deploy.refine import ViewHoming
 
@@ -129,17 +130,18 @@ def controller_config(start: dict[str, Any], where: str) -> ControllerConfig:
 
 def view_of_flight(start: dict[str, Any], memory: str | Path | None, where: str
                    ) -> ViewHoming | None:
-    """The flight's homing by view (its --method view and memory, or `memory` instead), or
-    None for a flight homed by the network alone."""
-    if start.get("method") != "view":
+    """The flight's homing by view (its --method view or perfect-memory and memory, or
+    `memory` instead), or None for a flight homed by the network alone."""
+    method = start.get("method")
+    if method not in MEMORY_METHODS:
         return None
     path = memory or start.get("memory_path")
     if not path:
         raise ReplayError(f"{where}: the flight homed by view but names no memory file "
                           "(give --memory)")
     try:
-        return ViewHoming.from_memory(load_view_memory(path),
-                                      adaptive_step=bool(start.get("adaptive_step", True)))
+        return view_homing(load_view_memory(path), str(method),
+                           adaptive_step=bool(start.get("adaptive_step", True)))
     except ViewMemoryError as e:
         raise ReplayError(str(e)) from None
 

@@ -45,6 +45,7 @@ from homing.sitl.gcs_driver import GUIDED_MODE, GcsDriver, NedTarget
 from homing.sitl.mission import (
     ALTITUDE_M,
     EDGE_M,
+    MEMORY_METHODS,
     SUCCESS_RADIUS_M,
     WAYPOINT_TOL_M,
     MissionConfig,
@@ -453,10 +454,11 @@ def run_campaign(cfg: CampaignConfig, command: str = PROG) -> tuple[CampaignSumm
     t0 = time.monotonic()
     flight = cfg.out / "flight"
     shared = cfg.model
-    if shared is None or cfg.method == "view":
+    if shared is None or cfg.method in MEMORY_METHODS:
         say(f"rendering the {cfg.pattern} learning flight ({cfg.camera_size} px)")
         render_learning_flight(cfg, flight)
-    memory = build_memory(flight, cfg.out / "memory.npz") if cfg.method == "view" else None
+    memory = (build_memory(flight, cfg.out / "memory.npz") if cfg.method in MEMORY_METHODS
+              else None)
     if shared is None and cfg.shared_network:
         say(f"training the shared network (homing-train --preset {cfg.preset})")
         shared = train_network(flight, cfg.out / "net", preset=cfg.preset, seed=cfg.train_seed,

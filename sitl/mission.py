@@ -66,7 +66,8 @@ WAYPOINT_TOL_M: Final = 0.05        # hover this close to a learning point befor
 VIEW_TOL_M: Final = 0.10            # a training view must be this close to its point
 NEST_VIEW_WAIT_S: Final = 120.0     # wait at most this long for the recorder's frames
 # homing-onboard's --method choices (deploy.options.METHODS; a test pins the two together)
-METHODS: Final = ("view", "network", "paper")
+METHODS: Final = ("view", "perfect-memory", "network", "paper")
+MEMORY_METHODS: Final = ("view", "perfect-memory")   # ... that home with a view memory
 STAGES: Final = ("learning flight", "train + export", "outbound + inbound", "visual homing",
                  "outcome")
 
@@ -618,10 +619,10 @@ def build_memory(flight: Path, memory: Path) -> Path:
 
 
 def method_args(method: str, memory: Path | None) -> list[str]:
-    """homing-onboard's --method (and --memory for homing by view)."""
-    if method == "view":
+    """homing-onboard's --method (and --memory for homing by view or perfect memory)."""
+    if method in MEMORY_METHODS:
         if memory is None:
-            raise ValueError("--method view needs the learning flight's view memory")
+            raise ValueError(f"--method {method} needs the learning flight's view memory")
         return ["--method", method, "--memory", str(memory)]
     return ["--method", method]
 
@@ -773,7 +774,7 @@ def run_mission(cfg: MissionConfig) -> MissionResult:
             flight = cfg.out / "learning" / "flight"
             model = stage_train(cfg, flight, say)
             memory = (build_memory(flight, cfg.out / "train" / "memory.npz")
-                      if cfg.method == "view" else None)
+                      if cfg.method in MEMORY_METHODS else None)
         summary["model"] = str(model)
         online = model.with_name(model.stem + ".summary.json")  # record --learn's figures
         if cfg.learn_online and online.exists():
@@ -871,7 +872,8 @@ def add_mission_arguments(p: argparse.ArgumentParser, method: str = "view") -> N
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--method", choices=METHODS, default=method,
                    help=f"homing-onboard --method ({method}): view (the learning flight's views "
-                        "kept as a memory; needs a view at the nest), network, or paper")
+                        "kept as a memory; needs a view at the nest), perfect-memory (as view, "
+                        "the best-matching view's home direction far out), network, or paper")
     c = p.add_argument_group("field conditions (docs/world.md)")
     add_conditions_argument(c, help="the conditions of both the learning flight and the "
                             f"homing: {CONDITIONS_HELP}")

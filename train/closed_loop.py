@@ -1,7 +1,8 @@
 """`homing-eval closed-loop`: homing from a ring of starting points in the learning flight's own
 simulated world, without the SITL vehicle: a kinematic closed loop for ablations.
 
-    homing-eval closed-loop FLIGHT --model model.onnx [--method view|network|paper]
+    homing-eval closed-loop FLIGHT --model model.onnx
+        [--method view|perfect-memory|network|paper]
         [--memory memory.npz] [--gazes K] [--starts 12] [--radius 5] [--max-steps 60]
         [--jpeg 90] [--conditions clear|overcast|evening|field|FILE] [--out result.json]
 
@@ -37,9 +38,8 @@ from homing.deploy.engine import InferenceEngine
 from homing.deploy.formats.cli import ExitCode, UsageError
 from homing.deploy.formats.learning_flight import FlightError, read_flight
 from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
-from homing.deploy.options import METHODS, PAPER, VIEW
+from homing.deploy.options import MEMORY_METHODS, METHODS, PAPER, VIEW, view_homing
 from homing.deploy.pipeline import Pipeline
-from homing.deploy.refine import ViewHoming
 from homing.deploy.unwarp import to_gray
 from homing.deploy.view_memory import memory_from_flight
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
@@ -83,10 +83,10 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
     nest = np.asarray(flight.meta.nest_ned_m, dtype=np.float64)
     pipeline = Pipeline(lens, InferenceEngine(model, lens), gazes=cfg.gazes)
     view = None
-    if cfg.method == VIEW:
+    if cfg.method in MEMORY_METHODS:
         memory = (load_view_memory(memory_path) if memory_path is not None
                   else memory_from_flight(flight))
-        view = ViewHoming.from_memory(memory, adaptive_step=not cfg.fixed_step)
+        view = view_homing(memory, cfg.method, adaptive_step=not cfg.fixed_step)
     rules = ControllerConfig()   # the onboard defaults: min confidence, step, arrival test
     mount = math.radians(lens.yaw_offset_deg)
     rng = np.random.default_rng(cfg.seed)
@@ -151,16 +151,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_conditions_argument(p, help="render the homing under these field conditions (the "
                             f"learning flight keeps its own): {CONDITIONS_HELP}")
     p.add_argument("--fixed-step", action="store_true",
-                   help="view: fixed 0.25 m steps far out (the ablation without the adaptive "
-                        "step)")
+                   help="view, perfect-memory: fixed 0.25 m steps far out (the ablation "
+                        "without the adaptive step)")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.method == PAPER and args.gazes != 1:
         raise UsageError("--method paper: one gaze (drop --gazes)")
-    if args.method != VIEW and args.memory is not None:
-        raise UsageError(f"--memory is for --method view, not {args.method}")
+    if args.method not in MEMORY_METHODS and args.memory is not None:
+        raise UsageError(f"--memory is for --method view or perfect-memory, not "
+                         f"{args.method}")
     if not (args.starts >= 1 and args.radius > 0 and args.max_steps >= 1
             and 1 <= args.jpeg <= 100 and args.position_noise >= 0):
         raise UsageError("--starts, --max-steps >= 1; --radius > 0; --jpeg 1-100; "

@@ -139,13 +139,19 @@ def test_a_look_near_home_localises_and_steps_to_the_nest(
     view = ViewHoming.from_memory(memory)
     for offset, yaw in (((0.25, -0.15), 2.0), ((-0.2, 0.2), -1.0), ((0.05, 0.3), 0.3)):
         code = view_code(render(forest, offset, yaw))
-        est, _ = localise(code, memory, view.anchors, view.profile)
-        assert math.dist(est, offset) < 0.15
-        # odometry says (5, 5); the step heads for the nest from there
+        loc = localise(code, memory, view.anchors, view.profile)
+        assert math.dist(loc.offset_ne, offset) < 0.15
+        assert loc.factor == pytest.approx(1.0, abs=0.03)     # the learning flight's light
+        # odometry says (5, 5); the step heads for the nest from there, the gaze turned round
         d = decide_by_view(view, render(forest, offset, yaw), (5.0, 5.0), yaw, 0.0, 0.25)
-        assert d.mode == "localised" and not d.arrived
+        assert d.mode == "localised" and not d.arrived and d.fix is not None
         to_nest = math.atan2(-offset[1], -offset[0])
-        assert abs(cv.wrap_angle(d.yaw_rad - to_nest)) < math.radians(25)
+        heading = math.atan2(d.target_ne[1] - 5.0, d.target_ne[0] - 5.0)
+        assert abs(cv.wrap_angle(heading - to_nest)) < math.radians(25)
+        assert math.dist(d.target_ne, (5.0, 5.0)) == pytest.approx(math.hypot(*offset),
+                                                                   abs=0.15)
+        assert d.yaw_rad == pytest.approx(float(cv.wrap_angle(yaw + math.pi)))
+        assert math.dist(d.fix.nest_ne, (5.0 - offset[0], 5.0 - offset[1])) < 0.15
 
 
 def _look(relative_rad: float, confidence: float, pano: np.ndarray) -> Look:
