@@ -101,7 +101,7 @@ def check_method(args: argparse.Namespace, lens: LensModel | None) -> Check:
     if method is None or method.view is None:
         name = method.name if method is not None else (args.method or NETWORK)
         return Check("method", True, f"{name}: the network's bearing and arrival test")
-    return Check("method", True, f"view: {args.memory}, {len(method.view.memory)} views, "
+    return Check("method", True, f"{method.name}: {args.memory}, {len(method.view.memory)} views, "
                                  f"matches the calibration")
 
 

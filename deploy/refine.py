@@ -8,15 +8,25 @@ the rotational image difference, RIDF, grows with the distance between two views
 
 - the nest ratio: the RIDF minimum against the view taken at the nest, in units of D1, the
   median difference of the learning flight's views about 1 m from the nest (`calibrate`);
-- nest ratio <= `arrive_ratio`: home;
-- nest ratio <= `near_ratio` (about half a metre out): the look is *localised* against the
-  stored views within `anchor_radius_m` of the nest: the point whose distances to them best
-  explain the look's differences to them, through the difference-vs-distance profile of the
-  learning flight's own pairs of views (`difference_profile`, `localise`). The step goes
-  from there straight to the nest; a position within `arrive_m` of it is home;
-- farther out: the network's bearing, with a step of `far_fraction` of the best-matching
-  stored view's distance from the nest (an adaptive step, at least --step-m); where the
-  network is unsure (below --min-confidence), that stored view's own home direction.
+- nest ratio <= `arrive_ratio`: home (a changed light only raises it, so it never fires
+  falsely);
+- nest ratio <= `near_ratio` (about half a metre out), or the best match within
+  `near_match_m` and the *light-corrected* nest ratio <= `near_ratio`: the look is
+  *localised* against the stored views within `anchor_radius_m` of the nest: the point whose
+  distances to them best explain the look's differences to them, through the
+  difference-vs-distance profile of the learning flight's own pairs of views
+  (`difference_profile`, `localise`) and one light factor per look (issue 17: a moved sun or
+  an overcast sky scales the look's correlations with every stored view alike; the factor
+  taken out of the nest difference gives the light-corrected ratio). The look's nest fix is
+  paired with the previous look's when that was seen with the opposite gaze, which cancels
+  the body-frame shift of a decentred camera; the step goes straight to the (paired) fix
+  with the gaze turned round, so that the next look pairs; a paired fix within `arrive_m`
+  is home;
+- farther out: the network's bearing (`--method perfect-memory`: the best-matching stored
+  view's home direction), with a step of `far_fraction` of that view's distance from the
+  nest (an adaptive step, at least --step-m); where the network is unsure (below
+  --min-confidence), or differs from the best match by more than `veto_deg` (off by
+  default), the best match's home direction.
 
 What it gains over the paper's loop, in SITL campaigns and in closed loops over forest seeds
 1-3: docs/homing.md.
@@ -196,6 +206,8 @@ class RefineConfig:
     nest_view_m: float = 0.1        # the memory must hold a view this close to the nest
     far_fraction: float = 0.5       # far out, step this fraction of the distance estimate
     max_far_step_m: float = 0.9     # under the bridge's 1 m step limit
+    veto_deg: float | None = None   # far out, the best match's direction instead of the
+                                    # network's when the two differ by more than this
 
     def __post_init__(self) -> None:
         if not 0 < self.arrive_ratio < self.near_ratio:
@@ -204,7 +216,8 @@ class RefineConfig:
         if not (self.arrive_m > 0 and self.max_near_step_m > 0 and self.anchor_radius_m > 0
                 and 0 < self.far_fraction <= 1 and self.max_far_step_m > 0
                 and self.near_match_m >= 0 and 0 < self.pair_turn_deg <= 180
-                and self.pair_agree_m > 0):
+                and self.pair_agree_m > 0
+                and (self.veto_deg is None or 0 <= self.veto_deg <= 180)):
             raise ValueError("refine: distances and fractions must be positive")
 
 
@@ -291,7 +304,7 @@ def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, fl
     if loc is not None:
         return near_home(view, loc, here, start, gaze_yaw_rad, ratio, evidence, last_fix)
     yaw, length, mode = float(cv.wrap_angle(gaze_yaw_rad + relative_rad)), step_m, "network"
-    if view.far_by_memory or not confident:
+    if view.far_by_memory or not confident or vetoed(cfg, relative_rad, match.relative_rad):
         yaw, mode = float(cv.wrap_angle(gaze_yaw_rad + match.relative_rad)), "memory"
     if view.adaptive_step:
         length = float(np.clip(cfg.far_fraction * match.distance_m, step_m,
@@ -299,6 +312,12 @@ def decide_by_view(view: ViewHoming, panorama: NDArray, here_ne: tuple[float, fl
     target = start + length * np.array([math.cos(yaw), math.sin(yaw)])
     return ViewDecision(False, float(cv.wrap_angle(yaw)), (float(target[0]), float(target[1])),
                         mode, ratio, evidence)
+
+
+def vetoed(cfg: RefineConfig, network_rad: float, memory_rad: float) -> bool:
+    """The best match vetoes the network's bearing (RefineConfig.veto_deg)."""
+    return cfg.veto_deg is not None and abs(math.degrees(float(
+        cv.wrap_angle(network_rad - memory_rad)))) > cfg.veto_deg
 
 
 def near_home(view: ViewHoming, loc: Localised, here: NDArray, start: NDArray,

@@ -258,3 +258,157 @@ def test_a_memory_without_a_view_at_the_nest_is_refused(memory: ViewMemory) -> N
     far = ViewMemory(memory.codes[5:], memory.offsets_ne_m[5:], memory.gaze_yaw_rad[5:], "h")
     with pytest.raises(ViewMemoryError, match="view nearest the nest is 0.3. m from it"):
         ViewHoming.from_memory(far)
+
+
+# --- under other light (issue 17) and perfect memory (issue 19) ----------------------------------
+
+
+def _noisy(pano: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """The panorama with noise at the view code's resolution (40 x 360, upsampled): it lowers
+    the look's correlation with every stored view by one factor, as a changed light does."""
+    import cv2
+
+    noise = np.random.default_rng(seed).normal(0.0, sigma, size=(40, 360)).astype(np.float32)
+    big = cv2.resize(noise, (pano.shape[1], pano.shape[0]), interpolation=cv2.INTER_NEAREST)
+    return pano.astype(np.float32) + big
+
+
+def test_localisation_fits_a_light_factor_on_constructed_differences() -> None:
+    """Differences made from the profile at a known point, through a light factor, and with a
+    uniform offset added to them all: the fit finds the point and the factor."""
+    from homing.deploy.refine import DifferenceProfile, correlation, fit_position
+
+    profile = DifferenceProfile(np.arange(1, 16) * 0.1, np.linspace(0.15, 1.1, 15))
+    rng = np.random.default_rng(2)
+    anchors = rng.uniform(-1.2, 1.2, size=(24, 2))
+    truth = np.array([0.23, -0.11])
+    clean = profile.at(np.hypot(*(anchors - truth).T))
+    # a light factor 0.83 (field and evening on forest seed 1)
+    lit = np.sqrt(2.0 * (1.0 - 0.83 * correlation(clean)))
+    fit = fit_position(lit, anchors, profile)
+    assert math.dist(fit.offset_ne, truth) < 0.03
+    assert fit.factor == pytest.approx(0.83, abs=0.005)
+    # a uniform offset on every difference (raises the nest's from 0.3 to 0.6 x D1)
+    fit = fit_position(clean + 0.2, anchors, profile)
+    assert math.dist(fit.offset_ne, truth) < 0.1
+    assert fit.factor < 0.95
+
+
+def test_arrival_when_a_changed_light_raises_every_difference(
+        forest: tuple[Renderer, np.ndarray], memory: ViewMemory) -> None:
+    """At the nest with every difference raised (the nest ratio above near_ratio, so the rule
+    before issue 17 stepped on by the network for ever): near home by the light-corrected
+    ratio, and home once two looks with opposite gazes place the nest where the vehicle is."""
+    view = ViewHoming.from_memory(memory)
+    first_pano = _noisy(render(forest, (0.03, 0.02), 0.4), 40.0, 1)
+    first = decide_by_view(view, first_pano, (3.0, 4.0), 0.4, 0.0, 0.25)
+    assert first.nest_ratio > view.config.near_ratio          # the absolute test fails
+    assert first.evidence["light_factor"] < 0.9
+    assert first.evidence["nest_ratio_light"] < view.config.arrive_ratio
+    assert first.mode == "localised" and not first.arrived and first.fix is not None
+    assert first.yaw_rad == pytest.approx(0.4 - math.pi)       # turned round for the pair
+    assert math.dist(first.target_ne, (3.0, 4.0)) < 0.1
+    second_pano = _noisy(render(forest, (0.03, 0.02), 0.4 - math.pi), 40.0, 2)
+    second = decide_by_view(view, second_pano, (3.0, 4.0), 0.4 - math.pi, 0.0, 0.25,
+                            last_fix=first.fix)
+    assert second.arrived and second.mode == "arrived" and second.evidence["paired"] == 1.0
+    # the same look without its pair: no arrival on one look
+    alone = decide_by_view(view, second_pano, (3.0, 4.0), 0.4 - math.pi, 0.0, 0.25)
+    assert not alone.arrived and alone.mode == "localised"
+
+
+def test_a_body_frame_shift_cancels_in_a_pair_and_a_pair_off_the_nest_is_not_home(
+        memory: ViewMemory) -> None:
+    """A decentred camera shifts every localised position by one vector in the body frame:
+    the two looks of a pair (opposite gazes) average it out; 0.3 m out they say so."""
+    from homing.deploy.refine import Localised, near_home
+
+    view = ViewHoming.from_memory(memory)
+    shift = np.array([-0.1, 0.13])           # forward, right: 0.16 m (the `field` preset's)
+
+    def look(truth: tuple[float, float], gaze: float, last: object = None) -> object:
+        c, s = math.cos(gaze), math.sin(gaze)
+        seen = np.asarray(truth) + np.array([c * shift[0] - s * shift[1],
+                                             s * shift[0] + c * shift[1]])
+        return near_home(view, Localised(seen, 0.01, 0.83), np.asarray(truth),
+                         np.asarray(truth), gaze, 0.9, {}, last)
+
+    one = look((0.02, 0.0), 1.0)
+    assert not one.arrived and one.fix is not None     # one look: a step, gaze turned round
+    assert math.dist(one.fix.nest_ne, (0.0, 0.0)) == pytest.approx(0.164, abs=0.001)
+    two = look((0.02, 0.0), 1.0 - math.pi, one.fix)
+    assert two.arrived and two.evidence["paired"] == 1.0
+    assert math.hypot(two.evidence["nest_offset_n_m"], two.evidence["nest_offset_e_m"]) < 0.03
+    # 0.3 m from the nest, the pair places the nest 0.3 m away: a step, not home
+    far_one = look((0.3, 0.0), 1.0)
+    far_two = look((0.3, 0.0), 1.0 - math.pi, far_one.fix)
+    assert not far_two.arrived and far_two.evidence["paired"] == 1.0
+    assert math.dist(far_two.target_ne, (0.0, 0.0)) < 0.03
+    # the same gaze twice does not pair (the shift does not cancel)
+    again = look((0.02, 0.0), 1.0, one.fix)
+    assert not again.arrived and again.evidence["paired"] == 0.0
+
+
+@pytest.mark.parametrize("conditions", ["evening", "field"])
+def test_no_arrival_two_metres_out_under_other_light(memory: ViewMemory,
+                                                     conditions: str) -> None:
+    from homing.sitl.conditions import load_conditions
+
+    world = build_world("forest", 1)
+    renderer = Renderer(world, LENS, conditions=load_conditions(conditions))
+    lit = (renderer, np.asarray(world.nest_enu_m, dtype=np.float64))
+    view = ViewHoming.from_memory(memory)
+    last = None
+    for k, (offset, gaze) in enumerate((((2.0, 0.0), 0.3), ((2.0, 0.0), 0.3 - math.pi),
+                                        ((0.0, -2.0), 2.0), ((0.0, -2.0), 2.0 - math.pi))):
+        d = decide_by_view(view, render(lit, offset, gaze), offset, gaze, 0.0, 0.25,
+                           last_fix=last if k % 2 else None)
+        assert not d.arrived and d.mode == "network", (offset, gaze, d.evidence)
+        assert d.nest_ratio > 1.2
+        last = d.fix
+
+
+def test_perfect_memory_options_and_decision(forest: tuple[Renderer, np.ndarray],
+                                             memory: ViewMemory, tmp_path: Path) -> None:
+    from homing.deploy.formats.calib import calibration_hash
+    from homing.deploy.options import PERFECT_MEMORY, view_homing
+
+    assert PERFECT_MEMORY == "perfect-memory" and PERFECT_MEMORY in METHODS
+    with pytest.raises(UsageError, match="--method perfect-memory needs --memory"):
+        homing_method(_args(method="perfect-memory"), LENS)
+    with pytest.raises(UsageError, match="--memory is for --method view or perfect-memory"):
+        homing_method(_args(method="network", memory=tmp_path / "m.npz"), LENS)
+    ours = ViewMemory(memory.codes, memory.offsets_ne_m, memory.gaze_yaw_rad,
+                      calibration_hash(LENS))
+    path = save_view_memory(ours, tmp_path / "m.npz")
+    chosen = homing_method(_args(method="perfect-memory", memory=path), LENS)
+    assert chosen.name == "perfect-memory" and chosen.view is not None
+    assert chosen.view.far_by_memory and chosen.view.adaptive_step
+    plain = homing_method(_args(memory=path), LENS)
+    assert plain.name == "view" and plain.view is not None and not plain.view.far_by_memory
+    with pytest.raises(ValueError, match="--method network does not home"):
+        view_homing(memory, "network")
+    # 2 m east of the nest, a confident network pointing north-east: perfect memory goes west
+    far = render(forest, (0.0, 2.0), 0.0)
+    d = decide_look(_look(math.pi / 4, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                    chosen.view)
+    assert d.decision == STEP and d.view and d.view["mode"] == "memory" and d.plan is not None
+    assert abs(cv.wrap_angle(d.plan.yaw_rad + math.pi / 2)) < math.radians(25)
+    assert math.dist((d.plan.north_m, d.plan.east_m), (0.0, 2.0)) == pytest.approx(
+        0.5 * d.view["match_distance_m"], abs=1e-3)           # the adaptive step, as view's
+    assert d.view["match_distance_m"] > 1.0
+    by_network = decide_look(_look(math.pi / 4, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(),
+                             None, plain.view)
+    assert by_network.view and by_network.view["mode"] == "network"
+    assert by_network.plan is not None and by_network.plan.yaw_rad == pytest.approx(math.pi / 4)
+
+
+def test_the_sitl_passes_perfect_memory_its_memory(tmp_path: Path) -> None:
+    from homing.sitl.mission import method_args
+
+    memory = tmp_path / "memory.npz"
+    assert method_args("perfect-memory", memory) == ["--method", "perfect-memory", "--memory",
+                                                     str(memory)]
+    assert method_args("paper", None) == ["--method", "paper"]
+    with pytest.raises(ValueError, match="--method perfect-memory needs the learning flight"):
+        method_args("perfect-memory", None)
