@@ -22,7 +22,7 @@ from homing.deploy.formats.calib import calibration_hash
 from homing.deploy.formats.cli import UsageError
 from homing.deploy.formats.view_memory import ViewMemory, ViewMemoryError, load_view_memory
 from homing.deploy.lens import LensModel
-from homing.deploy.refine import ViewHoming
+from homing.deploy.refine import RefineConfig, ViewHoming
 from homing.deploy.status import parse_address
 from homing.firmware_bridge.args import add_link_arguments, link_config_from_args
 
@@ -174,11 +174,12 @@ class Method:
     view: ViewHoming | None         # MEMORY_METHODS: the memory, its scale and the rules
 
 
-def view_homing(memory: ViewMemory, method: str, adaptive_step: bool = True) -> ViewHoming:
+def view_homing(memory: ViewMemory, method: str, adaptive_step: bool = True,
+                config: RefineConfig | None = None) -> ViewHoming:
     """The rules of a method that homes with a view memory (MEMORY_METHODS)."""
     if method not in MEMORY_METHODS:
         raise ValueError(f"--method {method} does not home with a view memory")
-    return ViewHoming.from_memory(memory, adaptive_step=adaptive_step,
+    return ViewHoming.from_memory(memory, config, adaptive_step=adaptive_step,
                                   far_by_memory=method == PERFECT_MEMORY)
 
 

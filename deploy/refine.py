@@ -25,8 +25,9 @@ the rotational image difference, RIDF, grows with the distance between two views
 - farther out: the network's bearing (`--method perfect-memory`: the best-matching stored
   view's home direction), with a step of `far_fraction` of that view's distance from the
   nest (an adaptive step, at least --step-m); where the network is unsure (below
-  --min-confidence), or differs from the best match by more than `veto_deg` (off by
-  default), the best match's home direction.
+  --min-confidence), or differs from the best match by more than `veto_deg` (45 deg; a
+  changed light turns the network's bearing, not the best match's), the best match's home
+  direction.
 
 What it gains over the paper's loop, in SITL campaigns and in closed loops over forest seeds
 1-3: docs/homing.md.
@@ -206,8 +207,9 @@ class RefineConfig:
     nest_view_m: float = 0.1        # the memory must hold a view this close to the nest
     far_fraction: float = 0.5       # far out, step this fraction of the distance estimate
     max_far_step_m: float = 0.9     # under the bridge's 1 m step limit
-    veto_deg: float | None = None   # far out, the best match's direction instead of the
+    veto_deg: float | None = 45.0   # far out, the best match's direction instead of the
                                     # network's when the two differ by more than this
+                                    # (None: never; docs/homing.md, "Under other light")
 
     def __post_init__(self) -> None:
         if not 0 < self.arrive_ratio < self.near_ratio:

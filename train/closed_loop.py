@@ -4,7 +4,8 @@ simulated world, without the SITL vehicle: a kinematic closed loop for ablations
     homing-eval closed-loop FLIGHT --model model.onnx
         [--method view|perfect-memory|network|paper]
         [--memory memory.npz] [--gazes K] [--starts 12] [--radius 5] [--max-steps 60]
-        [--jpeg 90] [--conditions clear|overcast|evening|field|FILE] [--out result.json]
+        [--jpeg 90] [--conditions clear|overcast|evening|field|FILE] [--fixed-step]
+        [--no-veto] [--out result.json]
 
 Each look renders the raw frame at the true pose (sitl.render, the flight's world, JPEG-coded
 as the SITL camera stream is), runs the onboard pipeline (deploy.pipeline: unwarp, engine) and
@@ -40,6 +41,7 @@ from homing.deploy.formats.learning_flight import FlightError, read_flight
 from homing.deploy.formats.view_memory import ViewMemoryError, load_view_memory
 from homing.deploy.options import MEMORY_METHODS, METHODS, PAPER, VIEW, view_homing
 from homing.deploy.pipeline import Pipeline
+from homing.deploy.refine import RefineConfig
 from homing.deploy.unwarp import to_gray
 from homing.deploy.view_memory import memory_from_flight
 from homing.sitl.conditions import CONDITIONS_HELP, add_conditions_argument
@@ -60,6 +62,7 @@ class LoopConfig:
     position_noise_m: float = 0.01
     seed: int = 0
     fixed_step: bool = False      # view: the fixed 0.25 m step far out (no adaptive step)
+    no_veto: bool = False         # view: the network's bearing far out even against the views
     conditions: str = "clear"     # the homing's field conditions (sitl/conditions.py)
 
 
@@ -86,7 +89,8 @@ def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
     if cfg.method in MEMORY_METHODS:
         memory = (load_view_memory(memory_path) if memory_path is not None
                   else memory_from_flight(flight))
-        view = view_homing(memory, cfg.method, adaptive_step=not cfg.fixed_step)
+        view = view_homing(memory, cfg.method, adaptive_step=not cfg.fixed_step,
+                           config=RefineConfig(veto_deg=None) if cfg.no_veto else None)
     rules = ControllerConfig()   # the onboard defaults: min confidence, step, arrival test
     mount = math.radians(lens.yaw_offset_deg)
     rng = np.random.default_rng(cfg.seed)
@@ -153,6 +157,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fixed-step", action="store_true",
                    help="view, perfect-memory: fixed 0.25 m steps far out (the ablation "
                         "without the adaptive step)")
+    p.add_argument("--no-veto", action="store_true",
+                   help="view: follow the network far out even where it differs from the best "
+                        "match by more than 45 deg (the ablation before issue 17's memory veto)")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
 
 
@@ -162,13 +169,15 @@ def run(args: argparse.Namespace) -> int:
     if args.method not in MEMORY_METHODS and args.memory is not None:
         raise UsageError(f"--memory is for --method view or perfect-memory, not "
                          f"{args.method}")
+    if args.no_veto and args.method != VIEW:
+        raise UsageError(f"--no-veto is for --method view, not {args.method}")
     if not (args.starts >= 1 and args.radius > 0 and args.max_steps >= 1
             and 1 <= args.jpeg <= 100 and args.position_noise >= 0):
         raise UsageError("--starts, --max-steps >= 1; --radius > 0; --jpeg 1-100; "
                          "--position-noise >= 0")
     cfg = LoopConfig(args.method, args.gazes, args.starts, args.radius, args.max_steps,
                      args.jpeg, args.position_noise, args.seed, args.fixed_step,
-                     args.conditions)
+                     args.conditions, args.no_veto)
     try:
         result = run_loop(args.flight, args.model, cfg, args.memory)
     except (FlightError, ViewMemoryError, ValueError) as e:

@@ -363,7 +363,7 @@ def test_no_arrival_two_metres_out_under_other_light(memory: ViewMemory,
                                         ((0.0, -2.0), 2.0), ((0.0, -2.0), 2.0 - math.pi))):
         d = decide_by_view(view, render(lit, offset, gaze), offset, gaze, 0.0, 0.25,
                            last_fix=last if k % 2 else None)
-        assert not d.arrived and d.mode == "network", (offset, gaze, d.evidence)
+        assert not d.arrived and d.mode in ("network", "memory"), (offset, gaze, d.evidence)
         assert d.nest_ratio > 1.2
         last = d.fix
 
@@ -397,10 +397,20 @@ def test_perfect_memory_options_and_decision(forest: tuple[Renderer, np.ndarray]
     assert math.dist((d.plan.north_m, d.plan.east_m), (0.0, 2.0)) == pytest.approx(
         0.5 * d.view["match_distance_m"], abs=1e-3)           # the adaptive step, as view's
     assert d.view["match_distance_m"] > 1.0
-    by_network = decide_look(_look(math.pi / 4, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(),
-                             None, plain.view)
+    # view: the network's bearing within 45 deg of the best match's; beyond, the memory veto
+    vetoed = decide_look(_look(math.pi / 4, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(),
+                         None, plain.view)
+    assert vetoed.view and vetoed.view["mode"] == "memory" and vetoed.plan is not None
+    assert vetoed.plan.yaw_rad == pytest.approx(d.plan.yaw_rad)
+    by_network = decide_look(_look(-math.pi / 2 + 0.5, 0.9, far), 0.0, 2.0, LookHistory(),
+                             _Rules(), None, plain.view)
     assert by_network.view and by_network.view["mode"] == "network"
-    assert by_network.plan is not None and by_network.plan.yaw_rad == pytest.approx(math.pi / 4)
+    assert by_network.plan is not None
+    assert by_network.plan.yaw_rad == pytest.approx(-math.pi / 2 + 0.5)
+    no_veto = view_homing(memory, "view", config=RefineConfig(veto_deg=None))
+    trusted = decide_look(_look(math.pi / 4, 0.9, far), 0.0, 2.0, LookHistory(), _Rules(), None,
+                          no_veto)
+    assert trusted.view and trusted.view["mode"] == "network"
 
 
 def test_the_sitl_passes_perfect_memory_its_memory(tmp_path: Path) -> None:
