@@ -62,8 +62,8 @@ class LoopConfig:
     position_noise_m: float = 0.01
     seed: int = 0
     fixed_step: bool = False      # view: the fixed 0.25 m step far out (no adaptive step)
-    no_veto: bool = False         # view: the network's bearing far out even against the views
     conditions: str = "clear"     # the homing's field conditions (sitl/conditions.py)
+    no_veto: bool = False         # view: the network's bearing far out even against the views
 
 
 def run_loop(flight_dir: Path, model: Path, cfg: LoopConfig,
