@@ -60,6 +60,8 @@ SEVERITY_ERROR: Final = 3
 SEVERITY_WARNING: Final = 4
 SEVERITY_NOTICE: Final = 5
 SEVERITY_INFO: Final = 6
+# a step whose next look needs its yaw (StepPlan.settle_yaw) settles within this of it too
+SETTLE_YAW_TOL_RAD: Final = math.radians(10.0)
 
 
 class Phase(StrEnum):
@@ -322,10 +324,12 @@ class HomingController:
             self._goto(target[0], target[1], yaw)
             self._sleep(0.1)
 
-    def _settle(self, target: tuple[float, float, float] | None) -> tuple[float, bool]:
+    def _settle(self, target: tuple[float, float, float] | None, settle_yaw: bool = False
+                ) -> tuple[float, bool]:
         """Wait (in short slices, honouring stop and override) until settled at the target,
         or where the vehicle is when there is none (after a hold); returns (time settled or
-        gave up, settled?)."""
+        gave up, settled?). `settle_yaw`: at the target's yaw too (SETTLE_YAW_TOL_RAD)."""
+        yaw_tol = {"yaw_tol_rad": SETTLE_YAW_TOL_RAD} if settle_yaw and target else {}
         deadline = self.clock() + self.cfg.settle_timeout_s
         while True:
             tel = self._check()
@@ -335,7 +339,8 @@ class HomingController:
                 goal = PositionTarget(north_m=target[0], east_m=target[1],
                                       down_m=self._down_m, yaw_rad=target[2])
                 if self.vehicle.wait_settled(goal, self.cfg.settle_tol_m, 0.25,
-                                             max_speed_m_s=self.cfg.settle_speed_m_s):
+                                             max_speed_m_s=self.cfg.settle_speed_m_s,
+                                             **yaw_tol):
                     return self.clock(), True
             else:
                 self._sleep(0.1)
@@ -345,13 +350,14 @@ class HomingController:
     def _homing(self, tel: TelemetryLike) -> Outcome:
         self._set_phase(Phase.HOMING, f"step {self.cfg.step_m:g} m, max {self.cfg.max_steps}")
         target: tuple[float, float, float] | None = None   # settle where it is
+        settle_yaw = False
         refusals = 0
         camera_ok_s = self.clock()
         while True:
             if self.steps >= self.cfg.max_steps:
                 raise _Stop("max_steps", f"{self.steps} steps without arriving")
-            settled_s, settled = self._settle(target)
-            target = None   # after a refusal: settle (hold) where it is
+            settled_s, settled = self._settle(target, settle_yaw)
+            target, settle_yaw = None, False   # after a refusal: settle (hold) where it is
             record: dict[str, Any] = {"step": self.steps, "phase": str(self.phase),
                                       "settled": settled}
             try:
@@ -416,6 +422,7 @@ class HomingController:
                            latency_ms=(t_sent - frame.t_capture_s) * 1e3, refusal=None)
             # A dry run never moves: it settles (and looks again) where the vehicle is.
             target = None if self.cfg.dry_run else (plan.north_m, plan.east_m, plan.yaw_rad)
+            settle_yaw = plan.settle_yaw
             if command is not None:
                 self._last_target_ne = (plan.north_m, plan.east_m)
 

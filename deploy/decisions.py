@@ -72,6 +72,8 @@ class StepPlan:
     yaw_rad: float               # the vehicle's new yaw: the home bearing
     north_m: float               # the step's target, local NED
     east_m: float
+    settle_yaw: bool = False     # look again only once this yaw is reached (homing by view
+                                 # pairs near-home looks of opposite gazes)
 
 
 def plan_step(north_m: float, east_m: float, look: Look, step_m: float) -> StepPlan:
@@ -249,5 +251,6 @@ def decide_look_by_view(look: Look, north_m: float, east_m: float, cfg: LookRule
         where = ("localised at the nest, twice" if "nest_offset_n_m" in d.evidence else
                  f"nest difference {d.nest_ratio:.2f} x its 1 m value")
         return LookDecision(ARRIVED, None, f"home by view: {where}", None, evidence)
-    return LookDecision(STEP, None, None, StepPlan(d.yaw_rad, d.target_ne[0], d.target_ne[1]),
+    return LookDecision(STEP, None, None, StepPlan(d.yaw_rad, d.target_ne[0], d.target_ne[1],
+                                                   settle_yaw=d.mode == "localised"),
                         evidence)

@@ -98,9 +98,10 @@ class VehicleLink(Protocol):
         ...
 
     def wait_settled(self, target: PositionTarget, tol_m: float, timeout_s: float, *,
-                     max_speed_m_s: float = 0.2) -> bool:
+                     max_speed_m_s: float = 0.2, yaw_tol_rad: float | None = None) -> bool:
         """True once telemetry puts the vehicle within `tol_m` of `target`, slower than
-        `max_speed_m_s` (LOCAL_POSITION_NED's velocity)."""
+        `max_speed_m_s` (LOCAL_POSITION_NED's velocity) and, if given, within `yaw_tol_rad`
+        of its yaw."""
         ...
 
     def status_text(self, text: str, severity: int) -> None:

@@ -86,7 +86,8 @@ class FakeVehicle:
         self.tel = replace(self.tel, mode=mode)
         return ACCEPTED
 
-    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2) -> bool:
+    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2,
+                     yaw_tol_rad: float | None = None) -> bool:
         return True
 
     def status_text(self, text: str, severity: int) -> None:

@@ -61,6 +61,7 @@ class ShortVehicle(FakeVehicle):
         super().__init__(north_m, east_m)
         self.short_m, self.push_at, self.push_ne = short_m, push_at, push_ne
         self.settle_asks: list[tuple[float, float]] = []
+        self.yaw_asks: list[float | None] = []
 
     def goto(self, target) -> None:
         n0, e0 = self.tel.north_m, self.tel.east_m
@@ -72,8 +73,10 @@ class ShortVehicle(FakeVehicle):
             n, e = n + self.push_ne[0], e + self.push_ne[1]
         self.tel = replace(self.tel, north_m=n, east_m=e)
 
-    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2) -> bool:
+    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2,
+                     yaw_tol_rad: float | None = None) -> bool:
         self.settle_asks.append((tol_m, max_speed_m_s))
+        self.yaw_asks.append(yaw_tol_rad)
         return True
 
 
@@ -157,3 +160,22 @@ def test_a_dry_run_reports_no_achieved_steps(tmp_path: Path) -> None:
     steps = _fly(tmp_path, vehicle, dry_run=True)
     assert steps and not any("achieved_step_m" in s for s in steps)
     assert {s["step_from"] for s in steps} == {ESTIMATE}
+
+
+def test_only_a_step_that_needs_its_yaw_settles_it(tmp_path: Path) -> None:
+    """Homing by view pairs near-home looks of opposite gazes (StepPlan.settle_yaw): such a
+    step is settled at its yaw too, so that the next look is not taken mid-turn; the
+    network's steps keep the position-only test."""
+    from homing.deploy.controller import SETTLE_YAW_TOL_RAD
+
+    vehicle = ShortVehicle(3.0, 0.0, short_m=0.0)
+    _fly(tmp_path, vehicle)
+    assert vehicle.yaw_asks and set(vehicle.yaw_asks) == {None}
+    with HomingLog(tmp_path / "h2.jsonl") as log:
+        controller = HomingController(vehicle, Camera(), Pipeline(LENS, HomeEngine(vehicle)),
+                                      log, ControllerConfig())
+        vehicle.yaw_asks.clear()
+        controller._settle((1.0, 0.0, 2.0), True)
+        controller._settle((1.0, 0.0, 2.0), False)
+    assert vehicle.yaw_asks == [SETTLE_YAW_TOL_RAD, None]
+    assert SETTLE_YAW_TOL_RAD == pytest.approx(math.radians(10))

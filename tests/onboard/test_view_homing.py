@@ -312,6 +312,18 @@ def test_arrival_when_a_changed_light_raises_every_difference(
     second = decide_by_view(view, second_pano, (3.0, 4.0), 0.4 - math.pi, 0.0, 0.25,
                             last_fix=first.fix)
     assert second.arrived and second.mode == "arrived" and second.evidence["paired"] == 1.0
+    # through decide_look: the near step settles its turned yaw, the pair is kept in history
+    history = LookHistory()
+    gaze = 0.4
+    step = decide_look(Look(0.0, 0.1, (0.1, 0.0), gaze, gaze, gaze, {}, first_pano), 3.0, 4.0,
+                       history, _Rules(), None, view)
+    assert step.decision == STEP and step.plan is not None and step.plan.settle_yaw
+    assert history.nest_fix is not None and history.nest_fix.gaze_yaw_rad == gaze
+    gaze = 0.4 - math.pi
+    home = decide_look(Look(0.0, 0.1, (0.1, 0.0), gaze, gaze, gaze, {}, second_pano), 3.0,
+                       4.0, history, _Rules(), None, view)
+    assert home.decision == ARRIVED
+    assert home.arrival == "home by view: localised at the nest, twice"
     # the same look without its pair: no arrival on one look
     alone = decide_by_view(view, second_pano, (3.0, 4.0), 0.4 - math.pi, 0.0, 0.25)
     assert not alone.arrived and alone.mode == "localised"
@@ -394,6 +406,7 @@ def test_perfect_memory_options_and_decision(forest: tuple[Renderer, np.ndarray]
                     chosen.view)
     assert d.decision == STEP and d.view and d.view["mode"] == "memory" and d.plan is not None
     assert abs(cv.wrap_angle(d.plan.yaw_rad + math.pi / 2)) < math.radians(25)
+    assert not d.plan.settle_yaw                  # far out: the position settles, as before
     assert math.dist((d.plan.north_m, d.plan.east_m), (0.0, 2.0)) == pytest.approx(
         0.5 * d.view["match_distance_m"], abs=1e-3)           # the adaptive step, as view's
     assert d.view["match_distance_m"] > 1.0
