@@ -191,6 +191,7 @@ class NestFix:
 
     gaze_yaw_rad: float
     nest_ne: tuple[float, float]
+    home: bool = False          # paired with the look before, it placed the vehicle at the nest
 
 
 @dataclass(frozen=True)
@@ -327,8 +328,10 @@ def near_home(view: ViewHoming, loc: Localised, here: NDArray, start: NDArray,
               last_fix: NestFix | None) -> ViewDecision:
     """A localised look: its nest fix, averaged with the previous look's when that was seen
     with the opposite gaze (a decentred camera's body-frame shift cancels); home when a
-    paired fix lies within arrive_m. Otherwise a step towards the fix with the gaze turned
-    round, so that the next look pairs with this one."""
+    paired fix lies within arrive_m for the second look running (one pair can still be 0.25 m
+    off with a 480 px camera under another light: its estimates fall 15-20 % short of the
+    nest's distance). Otherwise a step towards the fix with the gaze turned round, so that the
+    next look pairs with this one."""
     cfg = view.config
     fix = NestFix(gaze_yaw_rad, (float(here[0] - loc.offset_ne[0]),
                                  float(here[1] - loc.offset_ne[1])))
@@ -344,7 +347,9 @@ def near_home(view: ViewHoming, loc: Localised, here: NDArray, start: NDArray,
     evidence.update(nest_offset_n_m=round(float(-to_nest[0]), 3),
                     nest_offset_e_m=round(float(-to_nest[1]), 3), paired=float(paired),
                     localise_rms=round(loc.rms, 4))
-    if paired and dist <= cfg.arrive_m:
+    at_nest = paired and dist <= cfg.arrive_m
+    fix = NestFix(fix.gaze_yaw_rad, fix.nest_ne, at_nest)
+    if at_nest and last_fix is not None and last_fix.home:
         return ViewDecision(True, gaze_yaw_rad, (float(here[0]), float(here[1])), "arrived",
                             ratio, evidence, fix)
     heading = math.atan2(to_nest[1], to_nest[0])

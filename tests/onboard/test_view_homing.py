@@ -298,7 +298,8 @@ def test_arrival_when_a_changed_light_raises_every_difference(
         forest: tuple[Renderer, np.ndarray], memory: ViewMemory) -> None:
     """At the nest with every difference raised (the nest ratio above near_ratio, so the rule
     before issue 17 stepped on by the network for ever): near home by the light-corrected
-    ratio, and home once two looks with opposite gazes place the nest where the vehicle is."""
+    ratio, and home once two pairs of looks running (opposite gazes) place the nest where the
+    vehicle is."""
     view = ViewHoming.from_memory(memory)
     first_pano = _noisy(render(forest, (0.03, 0.02), 0.4), 40.0, 1)
     first = decide_by_view(view, first_pano, (3.0, 4.0), 0.4, 0.0, 0.25)
@@ -311,7 +312,13 @@ def test_arrival_when_a_changed_light_raises_every_difference(
     second_pano = _noisy(render(forest, (0.03, 0.02), 0.4 - math.pi), 40.0, 2)
     second = decide_by_view(view, second_pano, (3.0, 4.0), 0.4 - math.pi, 0.0, 0.25,
                             last_fix=first.fix)
-    assert second.arrived and second.mode == "arrived" and second.evidence["paired"] == 1.0
+    # the first pair at the nest: not yet home, it looks once more (gaze turned round again)
+    assert not second.arrived and second.mode == "localised"
+    assert second.evidence["paired"] == 1.0 and second.fix is not None and second.fix.home
+    assert second.yaw_rad == pytest.approx(float(cv.wrap_angle(0.4 - 2 * math.pi)))
+    third_pano = _noisy(render(forest, (0.03, 0.02), 0.4), 40.0, 3)
+    third = decide_by_view(view, third_pano, (3.0, 4.0), 0.4, 0.0, 0.25, last_fix=second.fix)
+    assert third.arrived and third.mode == "arrived" and third.evidence["paired"] == 1.0
     # through decide_look: the near step settles its turned yaw, the pair is kept in history
     history = LookHistory()
     gaze = 0.4
@@ -320,7 +327,11 @@ def test_arrival_when_a_changed_light_raises_every_difference(
     assert step.decision == STEP and step.plan is not None and step.plan.settle_yaw
     assert history.nest_fix is not None and history.nest_fix.gaze_yaw_rad == gaze
     gaze = 0.4 - math.pi
-    home = decide_look(Look(0.0, 0.1, (0.1, 0.0), gaze, gaze, gaze, {}, second_pano), 3.0,
+    again = decide_look(Look(0.0, 0.1, (0.1, 0.0), gaze, gaze, gaze, {}, second_pano), 3.0,
+                        4.0, history, _Rules(), None, view)
+    assert again.decision == STEP and history.nest_fix is not None and history.nest_fix.home
+    gaze = 0.4
+    home = decide_look(Look(0.0, 0.1, (0.1, 0.0), gaze, gaze, gaze, {}, third_pano), 3.0,
                        4.0, history, _Rules(), None, view)
     assert home.decision == ARRIVED
     assert home.arrival == "home by view: localised at the nest, twice"
@@ -333,12 +344,13 @@ def test_a_body_frame_shift_cancels_in_a_pair_and_a_pair_off_the_nest_is_not_hom
         memory: ViewMemory) -> None:
     """A decentred camera shifts every localised position by one vector in the body frame:
     the two looks of a pair (opposite gazes) average it out; 0.3 m out they say so."""
-    from homing.deploy.refine import Localised, near_home
+    from homing.deploy.refine import Localised, NestFix, ViewDecision, near_home
 
     view = ViewHoming.from_memory(memory)
     shift = np.array([-0.1, 0.13])           # forward, right: 0.16 m (the `field` preset's)
 
-    def look(truth: tuple[float, float], gaze: float, last: object = None) -> object:
+    def look(truth: tuple[float, float], gaze: float, last: NestFix | None = None
+             ) -> ViewDecision:
         c, s = math.cos(gaze), math.sin(gaze)
         seen = np.asarray(truth) + np.array([c * shift[0] - s * shift[1],
                                              s * shift[0] + c * shift[1]])
@@ -349,8 +361,10 @@ def test_a_body_frame_shift_cancels_in_a_pair_and_a_pair_off_the_nest_is_not_hom
     assert not one.arrived and one.fix is not None     # one look: a step, gaze turned round
     assert math.dist(one.fix.nest_ne, (0.0, 0.0)) == pytest.approx(0.164, abs=0.001)
     two = look((0.02, 0.0), 1.0 - math.pi, one.fix)
-    assert two.arrived and two.evidence["paired"] == 1.0
+    assert not two.arrived and two.evidence["paired"] == 1.0 and two.fix.home
     assert math.hypot(two.evidence["nest_offset_n_m"], two.evidence["nest_offset_e_m"]) < 0.03
+    three = look((0.02, 0.0), 1.0, two.fix)      # the second pair running: home
+    assert three.arrived and three.evidence["paired"] == 1.0
     # 0.3 m from the nest, the pair places the nest 0.3 m away: a step, not home
     far_one = look((0.3, 0.0), 1.0)
     far_two = look((0.3, 0.0), 1.0 - math.pi, far_one.fix)
@@ -359,6 +373,10 @@ def test_a_body_frame_shift_cancels_in_a_pair_and_a_pair_off_the_nest_is_not_hom
     # the same gaze twice does not pair (the shift does not cancel)
     again = look((0.02, 0.0), 1.0, one.fix)
     assert not again.arrived and again.evidence["paired"] == 0.0
+    # a pair at the nest, then one 0.3 m off (the vehicle was not there): not home
+    moved = look((0.3, 0.0), 1.0, two.fix)
+    assert not moved.arrived and moved.evidence["paired"] == 1.0 and not moved.fix.home
+    assert not look((0.02, 0.0), 1.0 - math.pi, two.fix).arrived   # same gaze: no pair
 
 
 @pytest.mark.parametrize("conditions", ["evening", "field"])
