@@ -151,12 +151,16 @@ def run() -> dict[str, dict]:
     view = _view(world, lens)
     far, near = _frame_at(world, lens, (2.0, 0.0)), _frame_at(world, lens, (0.2, -0.2))
 
-    def view_step(image: np.ndarray, mode: str) -> None:
+    # far out a network step, or the memory veto's (the bench's network is untrained)
+    FAR_MODES = ("network", "memory")  # noqa: N806
+
+    def view_step(image: np.ndarray, modes: tuple[str, ...]) -> None:
         look = one.look(image, tel.yaw_rad)
         origin, _ = step_origin((tel.north_m, tel.east_m), None, CFG.step_origin_tol_m)
         decided = decide_look(look, tel.north_m, tel.east_m, LookHistory(), CFG, origin, view)
-        if decided.plan is None or (decided.view or {}).get("mode") != mode:
-            raise RuntimeError(f"the look by view was not a {mode} step: {decided}")
+        if decided.plan is None or (decided.view or {}).get("mode") not in modes:
+            raise RuntimeError(f"the look by view was not a {' or '.join(modes)} step: "
+                               f"{decided}")
     stages: dict[str, list[float]] = {"gray": [], "unwarp": [], "infer": [], "decide": []}
 
     def step(pipeline: Pipeline = one, image: np.ndarray = frame, record: bool = False) -> None:
@@ -181,15 +185,15 @@ def run() -> dict[str, dict]:
             "step": lambda: step(record=True),
             "whole_gray": lambda: step(image=to_gray(frame)),
             "k9": lambda: step(many),
-            "view_far": lambda: view_step(far, "network"),
-            "view_near": lambda: view_step(near, "localised"),
+            "view_far": lambda: view_step(far, FAR_MODES),
+            "view_near": lambda: view_step(near, ("localised",)),
         }, ROUNDS, WARMUP)
         # on its own: a call that waits for OpenCV's workers sleeps, and on a loaded machine
         # the scheduler then favours whichever call comes next (measured: 2.8 against 6.4 ms)
         times.update(interleaved_ms({"cv2_threads": with_cv2_threads}, ROUNDS, WARMUP))
         cpu = interleaved_ms({"step": step, "whole_gray": lambda: step(image=to_gray(frame)),
-                              "view_far": lambda: view_step(far, "network"),
-                              "view_near": lambda: view_step(near, "localised")},
+                              "view_far": lambda: view_step(far, FAR_MODES),
+                              "view_near": lambda: view_step(near, ("localised",))},
                              ROUNDS, WARMUP, clock=time.thread_time)
     finally:
         cv2.setNumThreads(cv2_default)
