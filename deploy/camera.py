@@ -5,11 +5,13 @@ glob, or a network stream (HTTP MJPEG read here, RTSP and others through cv2.Vid
         frame = cam.read_latest(max_age_s=0.3, newer_than_s=settled_at_s, timeout_s=1.0)
 
 A grabber thread keeps only the newest frame, so a decision is never made on a stale view;
-each `Frame` carries its capture time on this host's monotonic clock (`time.monotonic()`, the
-clock of the bridge's telemetry). Decoding is lazy: only the frames that are read are decoded,
-straight to gray (and at reduced size where `decode_reduction` says the calibration allows), so
-a 15 fps camera costs little CPU between homing steps. A source that stops delivering for
-`stall_timeout_s` is closed and reopened.
+each `Frame` carries its capture time on the source's `clock`: this host's monotonic clock
+(`time.monotonic()`) by default; onboard, the bridge's link clock (the autopilot's time,
+firmware_bridge/clock.py), the clock of its telemetry, onto which `boot_clock` maps a stamp
+on the autopilot's clock (the SITL's X-Capture-Time-Boot). Decoding is lazy: only the frames
+that are read are decoded, straight to gray (and at reduced size where `decode_reduction` says
+the calibration allows), so a 15 fps camera costs little CPU between homing steps. A source
+that stops delivering for `stall_timeout_s` is closed and reopened.
 """
 
 from __future__ import annotations
@@ -43,6 +45,10 @@ REDUCTIONS: Final = (1, 2, 4, 8)
 # Part header carrying the capture time of an MJPEG frame (docs/onboard.md, docs/sitl.md).
 CAPTURE_TIME_HEADER: Final = "x-capture-time-monotonic"
 _JPEG_COMMENT_TIME: Final = re.compile(rb"capture_time_monotonic=([0-9.eE+-]+)")
+# the SITL's stamp on the autopilot's clock (seconds since its boot: its time_boot_ms / 1000)
+CAPTURE_BOOT_HEADER: Final = "x-capture-time-boot"
+_JPEG_COMMENT_BOOT: Final = re.compile(rb"capture_time_boot=([0-9.eE+-]+)")
+BootClock = Callable[[float], "float | None"]   # the autopilot's seconds since boot -> clock
 # An MJPEG part larger than this is refused unread: a 4K JPEG is a few MB; a length from a
 # broken or hostile server must not make us allocate or wait for gigabytes.
 MAX_PART_BYTES: Final = 64 << 20
@@ -160,8 +166,10 @@ def _reduce_decoded(image: NDArray, *, gray: bool, reduction: int) -> NDArray:
     return image
 
 
-def jpeg_comment_time(data: bytes) -> float | None:
-    """`capture_time_monotonic=<s>` from a JPEG COM segment before the scan, if present."""
+def jpeg_comment_time(data: bytes, pattern: re.Pattern[bytes] = _JPEG_COMMENT_TIME
+                      ) -> float | None:
+    """`capture_time_monotonic=<s>` (or another `pattern`) from a JPEG COM segment before the
+    scan, if present."""
     i = 2
     while i + 4 <= len(data) and data[i] == 0xFF:
         marker = data[i + 1]
@@ -169,29 +177,40 @@ def jpeg_comment_time(data: bytes) -> float | None:
             return None
         length = int.from_bytes(data[i + 2:i + 4], "big")
         if marker == 0xFE:
-            m = _JPEG_COMMENT_TIME.search(data[i + 4:i + 2 + length])
+            m = pattern.search(data[i + 4:i + 2 + length])
             if m:
                 return float(m.group(1))
         i += 2 + length
     return None
 
 
-def capture_time(headers: dict[str, str], jpeg: bytes, arrival_s: float) -> float:
+def capture_time(headers: dict[str, str], jpeg: bytes, arrival_s: float,
+                 boot_clock: BootClock | None = None) -> float:
     """The capture time of an MJPEG part: its header, its JPEG comment, else its arrival.
 
-    A stamp later than the arrival or older than 10 s is not on our clock (another host's
-    monotonic clock): arrival time is the honest answer then.
+    With `boot_clock` (the link clock's at_boot: the source's clock is then the link clock),
+    a stamp on the autopilot's clock (X-Capture-Time-Boot, the SITL's) comes first, mapped
+    onto it. A stamp later than the arrival or older than 10 s is not on our clock (another
+    host's monotonic clock): arrival time is the honest answer then.
     """
-    for stamp in (headers.get(CAPTURE_TIME_HEADER), jpeg_comment_time(jpeg)):
-        if stamp is None:
-            continue
-        try:
-            t = float(stamp)
-        except ValueError:
-            continue
-        if math.isfinite(t) and arrival_s - 10.0 <= t <= arrival_s + 1e-3:
+    stamps: list[float | None] = []
+    if boot_clock is not None:
+        for boot in (headers.get(CAPTURE_BOOT_HEADER), jpeg_comment_time(jpeg, _JPEG_COMMENT_BOOT)):
+            t_boot = _number(boot)
+            stamps.append(None if t_boot is None else boot_clock(t_boot))
+    stamps += [_number(headers.get(CAPTURE_TIME_HEADER)), jpeg_comment_time(jpeg)]
+    for t in stamps:
+        if t is not None and arrival_s - 10.0 <= t <= arrival_s + 1e-3:
             return t
     return arrival_s
+
+
+def _number(stamp: str | float | None) -> float | None:
+    try:
+        t = float(stamp) if stamp is not None else None
+    except ValueError:
+        return None
+    return t if t is not None and math.isfinite(t) else None
 
 
 # --- the interface ----------------------------------------------------------------------------
@@ -202,7 +221,8 @@ class FrameSource(ABC):
 
     def __init__(self, name: str, *, gray: bool = True, reduction: int = 1,
                  stall_timeout_s: float = 2.0, reopen_delay_s: float = 0.2,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 boot_clock: BootClock | None = None) -> None:
         if reduction not in REDUCTIONS:
             raise ValueError(f"decode reduction must be one of {REDUCTIONS}, got {reduction}")
         if not stall_timeout_s > 0:
@@ -212,7 +232,8 @@ class FrameSource(ABC):
         self.reduction = reduction
         self.stall_timeout_s = stall_timeout_s
         self.reopen_delay_s = reopen_delay_s
-        self.clock = clock
+        self.clock = clock            # the frames' times (the link clock, onboard)
+        self.boot_clock = boot_clock  # the autopilot's time since boot -> `clock` (or None)
         self._cond = threading.Condition()
         self._latest: tuple[_Captured, int] | None = None
         self._decoded: Frame | None = None
@@ -584,7 +605,7 @@ class MjpegHttpSource(FrameSource):
         if len(data) < length:
             raise CameraError(f"camera {self.name}: stream closed inside a frame")
         arrival = self.clock()
-        return _Captured(bytes(data), capture_time(headers, data, arrival))
+        return _Captured(bytes(data), capture_time(headers, data, arrival, self.boot_clock))
 
     def _close(self) -> None:
         if self._conn is not None:
@@ -597,12 +618,14 @@ class MjpegHttpSource(FrameSource):
 
 def open_source(spec: str, *, gray: bool = True, reduction: int = 1,
                 stall_timeout_s: float = 2.0, fps: float | None = None, loop: bool = False,
-                clock: Callable[[], float] = time.monotonic) -> FrameSource:
+                clock: Callable[[], float] = time.monotonic,
+                boot_clock: BootClock | None = None) -> FrameSource:
     """A started-on-enter frame source for a camera spec:
     `0` or `/dev/video0` (V4L2), a video file, an image folder or glob, or a URL
     (http(s) MJPEG read here; rtsp:// and others through cv2.VideoCapture)."""
     common: dict[str, Any] = dict(gray=gray, reduction=reduction,
-                                  stall_timeout_s=stall_timeout_s, clock=clock)
+                                  stall_timeout_s=stall_timeout_s, clock=clock,
+                                  boot_clock=boot_clock)
     spec = spec.strip()
     if not spec:
         raise CameraError("camera: empty source")

@@ -10,6 +10,7 @@ import dataclasses
 import sys
 import threading
 import traceback
+from collections.abc import Callable
 from typing import Any, Final
 
 from homing.deploy.controller import ControllerConfig, HomingController, Outcome
@@ -28,7 +29,7 @@ from homing.deploy.options import (
 )
 from homing.deploy.pipeline import Pipeline
 from homing.deploy.refine import ViewHoming
-from homing.deploy.session import camera_for, connect
+from homing.deploy.session import camera_for, connect, link_clock
 from homing.deploy.status import StatusBoard, StatusReporter, StatusServer
 from homing.deploy.vehicle_link import VehicleLink
 
@@ -66,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--gazes {k}: {args.model} was exported before multi-gaze looks "
                              f"(export it again, or --gazes 1)")
         frames = FrameStore(args.save_frames) if args.save_frames else None
-        camera, unwarp_lens = camera_for(args, lens)
+        clock = link_clock()    # the frames and the telemetry on the autopilot's time
+        camera, unwarp_lens = camera_for(args, lens, clock=clock)
         server = StatusServer(StatusBoard(), *address) if address else None
         log = HomingLog(args.log)
     except (UsageError, CalibrationError, ModelError, HomingLogError, ValueError) as e:
@@ -92,14 +94,14 @@ def run(args: argparse.Namespace) -> int:
     with cli.stop_on_signals() as stop, camera, log:
         try:
             try:
-                vehicle = connect(args, args.max_distance)
+                vehicle = connect(args, args.max_distance, clock=clock)
             except Exception as e:
                 log.write("summary", outcome="no_link", reason=str(e), steps=0, looks=0,
                           exit_code=ExitCode.ERROR)
                 print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
                 return ExitCode.ERROR
             outcome = _fly(args, vehicle, camera, pipeline, log, config, stop, board, frames,
-                           rate_hz, method.view)
+                           rate_hz, method.view, clock.now)
         finally:
             if server is not None:
                 server.close()
@@ -145,14 +147,16 @@ def _hold_quietly(vehicle: VehicleLink, log: HomingLog) -> None:
 
 def _fly(args: argparse.Namespace, vehicle: VehicleLink, camera: Any, pipeline: Pipeline,
          log: HomingLog, config: ControllerConfig, stop: threading.Event, board: StatusBoard,
-         frames: FrameStore | None, rate_hz: float, view: ViewHoming | None) -> Outcome:
-    """The controller over a connected vehicle; an unexpected error holds, is logged and
+         frames: FrameStore | None, rate_hz: float, view: ViewHoming | None,
+         clock: Callable[[], float]) -> Outcome:
+    """The controller over a connected vehicle, timing the vehicle's durations (settling,
+    frame ages and waits) on `clock`, the link clock; an unexpected error holds, is logged and
     becomes the `error` outcome (exit 1)."""
     reporter = None
     if rate_hz > 0:
         reporter = StatusReporter(board, vehicle, rate_hz,
                                   on_error=lambda text: log.write("warning", text=text)).start()
-    controller = HomingController(vehicle, camera, pipeline, log, config, stop,
+    controller = HomingController(vehicle, camera, pipeline, log, config, stop, clock=clock,
                                   status=board, frames=frames, view=view)
     try:
         return controller.run()

@@ -24,7 +24,7 @@ from homing.deploy.formats.cli import ExitCode, UsageError, stop_on_signals
 from homing.deploy.formats.learning_flight import FlightError, FlightMeta, FlightPose, FlightWriter
 from homing.deploy.options import add_source_arguments, link_config, parse_pair
 from homing.deploy.pose_series import MAX_GAP_S, Sample, far_enough, interpolate
-from homing.deploy.session import camera_for, connect
+from homing.deploy.session import camera_for, connect, link_clock
 
 PROG = "homing-onboard record"
 DESCRIPTION = "Record a learning flight (frames + poses) in the folder format homing-train reads."
@@ -161,14 +161,15 @@ def run(args: argparse.Namespace) -> int:
         if args.out.exists() and any(args.out.iterdir()):
             raise UsageError(f"--out: {args.out} exists and is not empty (a flight is never "
                              "appended to or overwritten)")
-        camera, _ = camera_for(args, lens, gray=not args.color)
+        clock = link_clock()    # frames and poses on the autopilot's time
+        camera, _ = camera_for(args, lens, gray=not args.color, clock=clock)
     except CalibrationError as e:
         raise UsageError(str(e)) from None
     learner: list[Any] = []
     with stop_on_signals() as stop:
         with camera:
             try:
-                vehicle = connect(args)
+                vehicle = connect(args, clock=clock)
             except Exception as e:
                 print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
                 return ExitCode.ERROR
@@ -189,7 +190,7 @@ def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | Non
     and put in `learner_out` (the caller finishes it once the camera is released)."""
     start = None
     while start is None and not stop.is_set():
-        start = history.pose_at(time.monotonic() - 0.1)
+        start = history.pose_at(vehicle.clock.now() - 0.1)
         stop.wait(0.05)
     if start is None:
         return ExitCode.OK
@@ -242,7 +243,7 @@ def _record_frames(args: argparse.Namespace, camera: Any, history: PoseHistory,
                 print(f"{PROG}: {e}", file=sys.stderr)
                 continue
             last_t = frame.t_capture_s
-            pose = history.wait_pose(frame.t_capture_s, timeout_s=0.5)
+            pose = history.wait_pose(frame.t_capture_s, timeout_s=0.5, clock=camera.clock)
             if pose is None or not far_enough(pose, last_kept, args.min_spacing_m):
                 skipped += 1
                 continue

@@ -6,7 +6,8 @@
         t = link.telemetry()
         link.goto(PositionTarget(t.north_m + 0.25, t.east_m, t.down_m, t.yaw_rad))
 
-Modules: link.py (`MavlinkLink`: the state and the threads), commands.py (COMMAND_LONG and its
+Modules: link.py (`MavlinkLink`: the state and the threads), clock.py (`LinkClock`: the
+autopilot's time, read from time_boot_ms), commands.py (COMMAND_LONG and its
 ack), streams.py (telemetry requests), safety.py (the setpoint rules), ownership.py (whose mode
 change it was: the pilot-override latch), receive.py (parsing and the telemetry cache),
 transport.py, codec.py, flavours.py, types.py, args.py (the shared link options).
@@ -15,6 +16,7 @@ Imports pymavlink and the standard library only (design.md allows numpy, but not
 it): never cv2, torch, deploy, train or sitl.
 """
 
+from homing.firmware_bridge.clock import LinkClock
 from homing.firmware_bridge.codec import TYPE_MASK_POSITION_YAW, load_signing_key
 from homing.firmware_bridge.link import MavlinkLink
 from homing.firmware_bridge.safety import FenceCentre, target_from_step
@@ -39,6 +41,7 @@ __all__ = [
     "ConnectTimeout",
     "FenceCentre",
     "LinkConfig",
+    "LinkClock",
     "LinkEvent",
     "MavlinkLink",
     "PositionStep",

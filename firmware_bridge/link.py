@@ -35,6 +35,7 @@ from typing import IO, NoReturn
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from homing.firmware_bridge.clock import LinkClock
 from homing.firmware_bridge.codec import (
     position_target_message,
     signing_timestamp,
@@ -104,9 +105,12 @@ class MavlinkLink:
     """The link to one autopilot. Create it with `MavlinkLink.connect(...)`."""
 
     def __init__(self, config: LinkConfig, limits: SafetyLimits,
-                 on_event: Callable[[LinkEvent], None] | None) -> None:
+                 on_event: Callable[[LinkEvent], None] | None,
+                 clock: LinkClock | None = None) -> None:
         self.config = config
         self.limits = limits
+        # the autopilot's time (clock.py): telemetry times and ages, waits for the vehicle
+        self.clock = clock or LinkClock()
         self._on_event = on_event
         self._t0 = time.monotonic()
         self._send_lock = threading.Lock()
@@ -156,13 +160,15 @@ class MavlinkLink:
 
     @classmethod
     def connect(cls, config: LinkConfig, limits: SafetyLimits | None = None,
-                on_event: Callable[[LinkEvent], None] | None = None) -> MavlinkLink:
-        """Open the port, wait for the autopilot's heartbeat, request telemetry.
+                on_event: Callable[[LinkEvent], None] | None = None,
+                clock: LinkClock | None = None) -> MavlinkLink:
+        """Open the port, wait for the autopilot's heartbeat, request telemetry. `clock`: the
+        link clock to keep (shared with a camera whose frames it stamps; default a new one).
 
         Raises BridgeError when the port cannot be opened and ConnectTimeout when no autopilot
         heartbeat arrives within `config.heartbeat_timeout_s`.
         """
-        link = cls(config, limits or SafetyLimits(), on_event)
+        link = cls(config, limits or SafetyLimits(), on_event, clock)
         try:
             link._open()
         except BaseException:
@@ -236,7 +242,8 @@ class MavlinkLink:
             override, active = self._override, self._session is not None
         inb = self._inbound
         peers = self._peers
-        return cache.snapshot(time.monotonic(), link_ok=link_ok, link_losses=losses,
+        link_now, wall_now = self.clock.read()
+        return cache.snapshot(link_now, wall_now=wall_now, link_ok=link_ok, link_losses=losses,
                               pilot_override=override, homing_active=active,
                               dropped_unsigned=inb.dropped_unsigned,
                               dropped_bad_signature=inb.dropped_bad_signature,
@@ -675,12 +682,14 @@ class MavlinkLink:
 
     def _wait_for(self, condition: Callable[[Telemetry], bool], timeout_s: float,
                   give_up: Callable[[], bool] = lambda: False) -> bool:
-        """Until `condition(telemetry)` holds (True), or timeout, close or `give_up()`."""
-        deadline = time.monotonic() + timeout_s
+        """Until `condition(telemetry)` holds (True), or timeout, close or `give_up()`. The
+        timeout is on the link clock, and never longer than on the wall."""
+        link_t0, wall_t0 = self.clock.read()
         while not self._stop.is_set() and not give_up():
             if condition(self.telemetry()):
                 return True
-            left = deadline - time.monotonic()
+            link_now, wall_now = self.clock.read()
+            left = timeout_s - max(link_now - link_t0, wall_now - wall_t0)
             if left <= 0:
                 return False
             with self._changed:
@@ -856,7 +865,10 @@ class MavlinkLink:
             flavour = flavour_for(int(msg.autopilot))
             if flavour is not self._cache.flavour:
                 self._cache.flavour = self.flavour = flavour
-        update = self._cache.update(msg, now)
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if isinstance(boot_ms, int):
+            self.clock.observe(boot_ms, now)
+        update = self._cache.update(msg, self.clock.at_wall(now), wall_s=now)
         self._react(update, now)
         with self._changed:
             self._changed.notify_all()
@@ -966,7 +978,8 @@ class MavlinkLink:
         cache = self._cache
         if cache is None:
             return
-        heard = cache.snapshot(now, link_ok=True, link_losses=0, pilot_override=False,
+        heard = cache.snapshot(self.clock.at_wall(now), wall_now=now, link_ok=True,
+                               link_losses=0, pilot_override=False,
                                homing_active=False).heard_age_s
         if heard > self.config.link_lost_after_s and self._link_ok:
             self._mark_lost(f"nothing heard from the autopilot for {heard:.1f} s")

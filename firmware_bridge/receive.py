@@ -123,6 +123,8 @@ class _State:
     position_t_s: float | None = None
     attitude_t_s: float | None = None
     heard_t_s: float | None = None
+    # the same arrivals on the wall clock: an age is never less than its wall age
+    walls: dict[str, float] = field(default_factory=dict)
     battery_voltage_v: float | None = None
     battery_remaining_pct: int | None = None
     global_alt_m: float | None = None
@@ -130,6 +132,10 @@ class _State:
     boot_ms: int | None = None
     last_heard: dict[str, float] = field(default_factory=dict)
     texts: deque[StatusText] = field(default_factory=lambda: deque(maxlen=STATUS_TEXTS_KEPT))
+
+
+# the messages whose arrival has an age in the snapshot (besides "heard": any message)
+_AGED = {"HEARTBEAT": "heartbeat", "LOCAL_POSITION_NED": "position", "ATTITUDE": "attitude"}
 
 
 def _f(value: float) -> float:
@@ -146,12 +152,18 @@ class TelemetryCache:
         self._s = _State()
         self._lock = threading.Lock()
 
-    def update(self, msg: Message, now: float) -> CacheUpdate:
+    def update(self, msg: Message, now: float, wall_s: float | None = None) -> CacheUpdate:
+        """`now`: the arrival on the link clock (clock.py); `wall_s`: on the wall (default
+        `now`, as when both are the wall)."""
         up = CacheUpdate()
         kind = msg.get_type()
+        wall = now if wall_s is None else wall_s
         with self._lock:
             s = self._s
             s.heard_t_s = now
+            s.walls["heard"] = wall
+            if kind in _AGED:
+                s.walls[_AGED[kind]] = wall
             s.last_heard[kind] = now
             if kind == "HEARTBEAT":
                 self._heartbeat(msg, now, up)
@@ -223,9 +235,18 @@ class TelemetryCache:
     def snapshot(self, now: float, *, link_ok: bool, link_losses: int, pilot_override: bool,
                  homing_active: bool, dropped_unsigned: int = 0, dropped_bad_signature: int = 0,
                  ignored_other_sources: int = 0, bad_data: int = 0,
-                 ignored_other_peers: int = 0, udp_peer: str | None = None) -> Telemetry:
-        def age(t: float | None) -> float:
-            return math.inf if t is None else max(0.0, now - t)
+                 ignored_other_peers: int = 0, udp_peer: str | None = None,
+                 wall_now: float | None = None) -> Telemetry:
+        """The state at link time `now` (wall time `wall_now`, default `now`). Each age is the
+        larger of its link age and its wall age: the autopilot's time decides, a frozen link
+        is stale on the wall."""
+        wall = now if wall_now is None else wall_now
+
+        def age(t: float | None, name: str) -> float:
+            if t is None:
+                return math.inf
+            t_wall = s.walls.get(name, t)
+            return max(0.0, now - t, wall - t_wall)
 
         with self._lock:
             s = self._s
@@ -237,9 +258,10 @@ class TelemetryCache:
                 east_m_s=s.east_m_s, down_m_s=s.down_m_s, yaw_rad=s.yaw_rad,
                 origin_known=s.origin_known, heartbeat_t_s=s.heartbeat_t_s,
                 position_t_s=s.position_t_s, attitude_t_s=s.attitude_t_s,
-                heard_t_s=s.heard_t_s, heartbeat_age_s=age(s.heartbeat_t_s),
-                position_age_s=age(s.position_t_s), attitude_age_s=age(s.attitude_t_s),
-                heard_age_s=age(s.heard_t_s), link_ok=link_ok, link_losses=link_losses,
+                heard_t_s=s.heard_t_s, heartbeat_age_s=age(s.heartbeat_t_s, "heartbeat"),
+                position_age_s=age(s.position_t_s, "position"),
+                attitude_age_s=age(s.attitude_t_s, "attitude"),
+                heard_age_s=age(s.heard_t_s, "heard"), link_ok=link_ok, link_losses=link_losses,
                 pilot_override=pilot_override, homing_active=homing_active,
                 battery_voltage_v=s.battery_voltage_v,
                 battery_remaining_pct=s.battery_remaining_pct,

@@ -22,7 +22,8 @@ behaviour was taken from, is in docs/sitl.md. The flight stack's own rules are a
 - Per-link stream rates (each link is a MAVLink channel, as ArduPilot's serial ports are);
   HEARTBEAT and STATUSTEXT go to every link, a COMMAND_ACK to the link that asked.
 
-Time is whatever the caller passes (time.monotonic() in `serve`, a virtual clock in tests).
+Time is whatever the caller passes (a SimClock's simulated time in `serve`: time.monotonic()
+at speedup 1; a virtual clock in tests).
 
 This module is the mode core (links, the clock, the vehicle and its drift, the EKF origin,
 what a mode does by its role, setpoint application, telemetry requests, the PARAM_* protocol);
@@ -51,6 +52,7 @@ from homing.sitl.autopilot_personality import GUIDED, LAND, RTL, TAKEOFF, Person
 from homing.sitl.autopilot_streams import Streams, requested_interval_s
 from homing.sitl.drift import OdometryDrift
 from homing.sitl.dynamics import PointMassCopter, VehicleState
+from homing.sitl.sim_clock import SimClock
 
 M = mav2  # MAVLink constants and message classes (ardupilotmega v2.0 dialect)
 
@@ -96,6 +98,8 @@ class Autopilot:
         self.personality = personality or ARDUCOPTER
         self.boot_s = boot_s
         self.now_s = boot_s
+        # Unix time on the simulated clock (SYSTEM_TIME), as ArduPilot's SITL simulates GPS time
+        self.unix_offset_s = time.time() - boot_s
         self.mode = self.personality.boot_mode
         self.armed = False
         self.origin_set = False
@@ -499,22 +503,26 @@ _HANDLERS: dict[str, Callable[[Autopilot, Link, Any], None]] = {
 
 def serve(hub: MavlinkHub, autopilot: Autopilot, stop: threading.Event, *,
           tick_s: float = 0.01, on_tick: Callable[[Autopilot], None] | None = None,
-          clock: Callable[[], float] = time.monotonic) -> None:
-    """The autopilot's main loop: read every link, handle, step the vehicle, send telemetry."""
-    next_tick = clock()
+          clock: SimClock | None = None) -> None:
+    """The autopilot's main loop: read every link, handle, step the vehicle, send telemetry.
+    The loop is paced on the wall (a tick every `tick_s`); the autopilot lives on `clock`'s
+    simulated time (sim_clock.py; default: the wall, speedup 1)."""
+    clock = clock or SimClock()
+    next_tick = clock.wall()
     while not stop.is_set():
-        now = clock()
-        arrived = hub.poll(max(0.0, next_tick - now))
+        wall = clock.wall()
+        arrived = hub.poll(max(0.0, next_tick - wall))
         with autopilot.lock:
+            now = clock.advance()
             for link, msg in arrived:
-                autopilot.now_s = max(autopilot.now_s, clock())
+                autopilot.now_s = max(autopilot.now_s, now)
                 autopilot.handle(link, msg)
-            now = clock()
-            if now >= next_tick:
-                autopilot.tick(now)
+            wall = clock.wall()
+            if wall >= next_tick:
+                autopilot.tick(clock.advance())
                 next_tick += tick_s
-                if next_tick < now:  # overloaded: skip, do not burst
-                    next_tick = now + tick_s
+                if next_tick < wall:  # overloaded: skip, do not burst
+                    next_tick = wall + tick_s
                 if on_tick is not None:
                     on_tick(autopilot)
         hub.flush()

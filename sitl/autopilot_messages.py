@@ -6,7 +6,6 @@ state. A builder returns None where ArduPilot sends nothing (no position before 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Final
 
@@ -127,7 +126,8 @@ def ekf_status(ap: Autopilot) -> Any:
 
 
 def system_time(ap: Autopilot) -> Any:
-    return M.MAVLink_system_time_message(int(time.time() * 1e6), ap.time_boot_ms)
+    return M.MAVLink_system_time_message(int((ap.now_s + ap.unix_offset_s) * 1e6),
+                                        ap.time_boot_ms)
 
 
 def position_target(ap: Autopilot) -> Any:

@@ -4,11 +4,15 @@
     GET /snapshot.jpg   the newest frame as a single JPEG
 
 Each part carries its capture time (the moment the true pose was sampled) on this host's
-time.monotonic() clock, which deploy's frame sources read (docs/sitl.md):
+time.monotonic() clock, which deploy's frame sources read (docs/sitl.md), and, from the SITL,
+on the simulated autopilot's clock (seconds since its boot, the clock of its time_boot_ms;
+at `--speedup N` that clock runs N times faster than the wall):
     X-Capture-Time-Monotonic: <s>        part header
     X-Capture-Time-Unix: <s>             part header (wall clock, for logs)
+    X-Capture-Time-Boot: <s>             part header (the autopilot's clock; only with `times`)
     X-Frame-Seq: <n>                     part header
-    COM segment "capture_time_monotonic=<s> capture_time_unix=<s> seq=<n>" in the JPEG itself
+    COM segment "capture_time_monotonic=<s> capture_time_unix=<s> [capture_time_boot=<s>]
+    seq=<n>" in the JPEG itself
 so that the stamp survives a proxy that drops part headers. cv2.VideoCapture(url) (FFmpeg's
 mpjpeg demuxer) opens the stream as it opens a real camera's.
 
@@ -26,7 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import cv2
 import numpy as np
@@ -34,6 +38,18 @@ from numpy.typing import NDArray
 
 BOUNDARY: Final = "homingframe"
 FrameFunction = Callable[[], tuple[NDArray[np.uint8], float]]
+
+
+class FrameTimes(Protocol):
+    """The clock of a frame function's capture times (the SITL's simulated clock)."""
+
+    def wall_s(self, t_s: float) -> float:
+        """This host's time.monotonic() at capture time `t_s`."""
+        ...
+
+    def boot_s(self, t_s: float) -> float:
+        """The autopilot's time since boot at capture time `t_s`."""
+        ...
 
 
 class FrameUnavailable(Exception):
@@ -46,6 +62,7 @@ class EncodedFrame:
     t_capture_s: float       # time.monotonic() when the pose was sampled
     t_unix_s: float
     jpeg: bytes
+    t_boot_s: float | None = None   # the autopilot's time since boot then (with `times`)
 
 
 def jpeg_with_comment(image: NDArray[np.uint8], comment: str, quality: int = 90) -> bytes:
@@ -66,10 +83,14 @@ class CameraServer:
     """Serves frames from `frame_function` on http://HOST:PORT/stream.mjpg."""
 
     def __init__(self, frame_function: FrameFunction, *, host: str = "127.0.0.1",
-                 port: int = 5600, fps: float = 15.0, jpeg_quality: int = 90) -> None:
+                 port: int = 5600, fps: float = 15.0, jpeg_quality: int = 90,
+                 times: FrameTimes | None = None) -> None:
+        """`fps` on the wall; `times`: the clock of the frame function's capture times (None:
+        time.monotonic(), and no X-Capture-Time-Boot)."""
         if not fps >= 0:
             raise ValueError(f"camera fps must be >= 0, got {fps}")
         self._frame_function = frame_function
+        self._times = times
         self.fps = float(fps)
         self.jpeg_quality = int(jpeg_quality)
         self._latest: EncodedFrame | None = None
@@ -125,13 +146,17 @@ class CameraServer:
 
     def _render_locked(self) -> EncodedFrame:
         t0 = time.perf_counter()
-        image, t_capture = self._frame_function()
+        image, t_frame = self._frame_function()
+        t_capture, t_boot = t_frame, None
+        if self._times is not None:
+            t_capture, t_boot = self._times.wall_s(t_frame), self._times.boot_s(t_frame)
         t_unix = time.time() - (time.monotonic() - t_capture)
         seq = (self._latest.seq + 1) if self._latest else 0
+        boot = "" if t_boot is None else f"capture_time_boot={t_boot:.6f} "
         comment = (f"capture_time_monotonic={t_capture:.6f} capture_time_unix={t_unix:.6f} "
-                   f"seq={seq}")
+                   f"{boot}seq={seq}")
         frame = EncodedFrame(seq, t_capture, t_unix,
-                             jpeg_with_comment(image, comment, self.jpeg_quality))
+                             jpeg_with_comment(image, comment, self.jpeg_quality), t_boot)
         with self._cond:
             self._latest = frame
             self.frames_rendered += 1
@@ -224,6 +249,8 @@ class CameraServer:
             def _stamp_headers(self, frame: EncodedFrame) -> None:
                 self.send_header("X-Capture-Time-Monotonic", f"{frame.t_capture_s:.6f}")
                 self.send_header("X-Capture-Time-Unix", f"{frame.t_unix_s:.6f}")
+                if frame.t_boot_s is not None:
+                    self.send_header("X-Capture-Time-Boot", f"{frame.t_boot_s:.6f}")
                 self.send_header("X-Frame-Seq", str(frame.seq))
 
             def _stream(self) -> None:
@@ -242,10 +269,12 @@ class CameraServer:
                         if frame is None:
                             continue
                         last = frame.seq
+                        boot = ("" if frame.t_boot_s is None
+                                else f"X-Capture-Time-Boot: {frame.t_boot_s:.6f}\r\n")
                         head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
                                 f"Content-Length: {len(frame.jpeg)}\r\n"
                                 f"X-Capture-Time-Monotonic: {frame.t_capture_s:.6f}\r\n"
-                                f"X-Capture-Time-Unix: {frame.t_unix_s:.6f}\r\n"
+                                f"X-Capture-Time-Unix: {frame.t_unix_s:.6f}\r\n{boot}"
                                 f"X-Frame-Seq: {frame.seq}\r\n\r\n")
                         self.wfile.write(head.encode() + frame.jpeg + b"\r\n")
                         self.wfile.flush()

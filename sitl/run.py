@@ -5,6 +5,7 @@ PX4-like) MAVLink autopilot + camera stream.
                     [--autopilot ardupilot|px4]
                     --camera-port 5600 --world forest --seed 1 --start 538,566 [--yaw 0]
                     [--drift paper] [--truth truth.jsonl] [--calib-out calib.yaml]
+                    [--speedup N]
 
 Once every endpoint and the camera serve, one JSON line goes to stdout:
     {"event": "ready", "camera_url": "http://127.0.0.1:5600/stream.mjpg", "mavlink": [...], ...}
@@ -35,12 +36,14 @@ from homing.sitl.conditions import add_conditions_argument, load_conditions
 from homing.sitl.drift import DriftError, OdometryDrift, parse_drift
 from homing.sitl.dynamics import VEHICLE_MODELS, PointMassCopter, VehicleState, vehicle_model
 from homing.sitl.px4 import Px4
+from homing.sitl.sim_clock import SimClock
 
 DEFAULT_MAVLINK = "udpout:127.0.0.1:14550"  # where ArduPilot's sim_vehicle.py sends by default
 AUTOPILOTS = ("ardupilot", "px4")
 # the SITL homes: ArduPilot's CMAC (Tools/autotest/locations.txt) and PX4's PX4_HOME_LAT/LON/ALT
 DEFAULT_ORIGINS = {"ardupilot": "-35.363262,149.165237,584", "px4": "47.397742,8.545594,488"}
 MIN_CAMERA_HEIGHT_M = 0.05
+MAX_SPEEDUP = 100.0
 
 
 class RunError(Exception):
@@ -80,6 +83,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
                    help="geodetic EKF origin = home (default: the SITL home of the autopilot: "
                         "ArduPilot's CMAC, PX4's Zurich)")
+    g.add_argument("--speedup", type=float, default=1.0, metavar="N",
+                   help="simulated time runs N times faster than the wall, as ArduPilot SITL's "
+                        "--speedup: dynamics, stream rates, delays, time_boot_ms, the camera's "
+                        "rate and stamps (default 1: the wall; docs/sitl.md)")
     g.add_argument("--disarm-delay", type=float, default=10.0, metavar="S",
                    help="ArduPilot: armed on the ground this long: disarm (DISARM_DELAY, "
                         "default 10); PX4 uses COM_DISARM_PRFLT / COM_DISARM_LAND")
@@ -135,13 +142,15 @@ def _load_world(spec: str, seed: int) -> Any:
 
 
 class TruthRecorder:
-    """The true pose to truth.jsonl as it changes (at most 20 a second)."""
+    """The true pose to truth.jsonl as it changes (at most 20 a simulated second). `t_s` is the
+    host's monotonic clock (the clock of the mission's own times), `t_boot_s` simulated."""
 
     MIN_INTERVAL_S = 0.05
 
     def __init__(self, out: TruthWriter, start_enu_m: tuple[float, float],
-                 height_fn: Any) -> None:
+                 height_fn: Any, clock: SimClock | None = None) -> None:
         self.out = out
+        self.clock = clock or SimClock()
         self.start = start_enu_m
         self.height_fn = height_fn
         self._last: tuple[float, ...] | None = None
@@ -160,7 +169,7 @@ class TruthRecorder:
         east, north = self.world_enu(s)
         est = autopilot.estimate_ned()
         self.out.write(TruthRecord(
-            t_s=round(now, 6), t_unix_s=round(time.time(), 6),
+            t_s=round(self.clock.wall_at(now), 6), t_unix_s=round(time.time(), 6),
             t_boot_s=round(now - autopilot.boot_s, 6),
             east_m=round(east, 4), north_m=round(north, 4), up_m=round(-s.down_m, 4) + 0.0,
             height_above_terrain_m=round(self.height_fn(s), 4),
@@ -191,6 +200,11 @@ def _run(args: argparse.Namespace) -> int:
     lat, lon, alt = _pair(args.origin or DEFAULT_ORIGINS[autopilot_kind], "--origin", 3)
     if args.camera_size < 16:
         raise RunError(f"--camera-size {args.camera_size}: must be at least 16 px")
+    speedup = getattr(args, "speedup", 1.0)
+    if not (math.isfinite(speedup) and 0 < speedup <= MAX_SPEEDUP):
+        raise RunError(f"--speedup {speedup:g}: must be > 0 and at most {MAX_SPEEDUP:g}")
+    if speedup != 1.0 and (args.faults or args.fault_log):
+        raise RunError("--faults/--fault-log run on the wall clock: not with --speedup")
     config = AutopilotConfig(origin_delay_s=args.origin_delay, origin_lat_deg=lat,
                              origin_lon_deg=lon, origin_alt_m=alt,
                              disarm_delay_s=args.disarm_delay)
@@ -204,7 +218,8 @@ def _run(args: argparse.Namespace) -> int:
     terrain = world.terrain_height_m if world is not None else (lambda e, n: 0.0)
     ground0 = float(terrain(*start))
 
-    boot = time.monotonic()
+    clock = SimClock(speedup)
+    boot = clock.now()
     vehicle = PointMassCopter(vehicle_model(args.vehicle_model), yaw_rad=math.radians(args.yaw),
                               seed=args.seed, t_s=boot)
     autopilot = Autopilot(config, vehicle, OdometryDrift(drift_params, seed=args.seed),
@@ -243,15 +258,15 @@ def _run(args: argparse.Namespace) -> int:
     try:
         if not args.no_camera:
             camera = _start_camera(args, world, autopilot, truth_enu, height_above_terrain,
-                                   faults)
-        writer = (TruthRecorder(truth_out, start, height_above_terrain) if truth_out
+                                   clock, faults)
+        writer = (TruthRecorder(truth_out, start, height_above_terrain, clock) if truth_out
                   else None)
         if writer is not None:
             writer(autopilot)
         ready = {"event": "ready", "camera_url": camera.url if camera else None,
                  "mavlink": [s.url for s in specs], "peer_urls": [s.peer_url for s in specs],
                  "truth": args.truth, "calib": args.calib_out, "pid": os.getpid(),
-                 "start_enu_m": list(start)}
+                 "start_enu_m": list(start), "speedup": speedup}
         print(json.dumps(ready), flush=True)
         on_tick = writer
         if faults is not None:
@@ -259,7 +274,7 @@ def _run(args: argparse.Namespace) -> int:
                 session.tick(ap)
                 if writer is not None:
                     writer(ap)
-        serve(hub, autopilot, stop, on_tick=on_tick)
+        serve(hub, autopilot, stop, on_tick=on_tick, clock=clock)
     finally:
         if camera is not None:
             camera.stop()
@@ -271,8 +286,22 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+class SimFrameTimes:
+    """The camera's capture times are simulated seconds: stamped on the wall and on the
+    autopilot's boot clock (camera_server.FrameTimes)."""
+
+    def __init__(self, clock: SimClock, autopilot: Autopilot) -> None:
+        self.clock, self.autopilot = clock, autopilot
+
+    def wall_s(self, t_s: float) -> float:
+        return self.clock.wall_at(t_s)
+
+    def boot_s(self, t_s: float) -> float:
+        return t_s - self.autopilot.boot_s
+
+
 def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, truth_enu: Any,
-                  height_fn: Any, faults: Any = None) -> Any:
+                  height_fn: Any, clock: SimClock, faults: Any = None) -> Any:
     from homing.sitl.camera_server import CameraServer
     from homing.sitl.render import CameraPose, Renderer, default_lens
 
@@ -283,9 +312,9 @@ def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, tr
     count = itertools.count()
 
     def frame() -> tuple[Any, float]:
-        with autopilot.lock:  # the pose and its time, sampled together
-            t = time.monotonic()
+        with autopilot.lock:  # the pose and its (simulated) time, sampled together
             s = autopilot.truth()
+            t = autopilot.vehicle.t_s
         east, north = truth_enu(s)
         # noise seeded by the frame's number, wind by the time since boot
         tilt = (s.roll_rad, s.pitch_rad) if args.camera_attitude else (0.0, 0.0)
@@ -295,8 +324,11 @@ def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, tr
 
     try:
         server_class = faults.camera_server_class() if faults is not None else CameraServer
+        # the frame rate is per simulated second: N times the wall's at --speedup N
         server = server_class(frame, host=args.camera_host, port=args.camera_port,
-                              fps=args.camera_fps, jpeg_quality=args.jpeg_quality)
+                              fps=args.camera_fps * clock.speedup,
+                              jpeg_quality=args.jpeg_quality,
+                              times=SimFrameTimes(clock, autopilot))
     except OSError as e:
         raise RunError(f"--camera-port {args.camera_port}: {e.strerror or e}") from None
     return server.start()
