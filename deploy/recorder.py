@@ -10,13 +10,14 @@ The recorder only listens: it sends no command to the vehicle.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from homing.deploy.camera import CameraError, EndOfSource, StaleFrameError
 from homing.deploy.formats.calib import CalibrationError, load_calibration
@@ -25,6 +26,9 @@ from homing.deploy.formats.learning_flight import FlightError, FlightMeta, Fligh
 from homing.deploy.options import add_source_arguments, link_config, parse_pair
 from homing.deploy.pose_series import MAX_GAP_S, Sample, far_enough, interpolate
 from homing.deploy.session import camera_for, connect, link_clock
+
+if TYPE_CHECKING:
+    from homing.firmware_bridge import LinkClock
 
 PROG = "homing-onboard record"
 DESCRIPTION = "Record a learning flight (frames + poses) in the folder format homing-train reads."
@@ -35,11 +39,13 @@ POSE_SOURCE = "ekf"   # LOCAL_POSITION_NED + ATTITUDE, interpolated to the captu
 class PoseHistory:
     """Position and yaw samples from the bridge's telemetry, each at the time the autopilot's
     message arrived (its `*_t_s`), kept for the last `keep_s` seconds. A thread polls the
-    telemetry snapshot faster than the messages come."""
+    telemetry snapshot faster than the messages come. `clock`: the clock of those times (the
+    link clock's now)."""
 
     def __init__(self, vehicle: Any, keep_s: float = 10.0, poll_s: float = 0.005,
-                 max_gap_s: float = MAX_GAP_S) -> None:
+                 max_gap_s: float = MAX_GAP_S, clock: LinkClock | None = None) -> None:
         self.vehicle = vehicle
+        self._link_clock = clock
         self.keep_s = keep_s
         self.poll_s = poll_s
         self.max_gap_s = max_gap_s
@@ -49,6 +55,14 @@ class PoseHistory:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pose-history", daemon=True)
+
+    def clock(self) -> float:
+        """The clock of the samples' times: the link clock (or the host's, without one)."""
+        return self._link_clock.now() if self._link_clock is not None else time.monotonic()
+
+    def to_host(self, t_s: float) -> float:
+        """A sample time on the host's time.monotonic()."""
+        return self._link_clock.to_wall(t_s) if self._link_clock is not None else t_s
 
     def start(self) -> PoseHistory:
         self._thread.start()
@@ -85,13 +99,12 @@ class PoseHistory:
             return None
         return FlightPose(t_s, pos[0], pos[1], pos[2], yaw[0], POSE_SOURCE)
 
-    def wait_pose(self, t_s: float, timeout_s: float,
-                  clock: Callable[[], float] = time.monotonic) -> FlightPose | None:
+    def wait_pose(self, t_s: float, timeout_s: float) -> FlightPose | None:
         """The pose at `t_s`, waiting for the message after it to arrive."""
-        deadline = clock() + timeout_s
+        deadline = self.clock() + timeout_s
         while True:
             pose = self.pose_at(t_s)
-            if pose is not None or clock() >= deadline:
+            if pose is not None or self.clock() >= deadline:
                 return pose
             time.sleep(self.poll_s)
 
@@ -173,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
             except Exception as e:
                 print(f"{PROG}: cannot connect to {args.mavlink}: {e}", file=sys.stderr)
                 return ExitCode.ERROR
-            history = PoseHistory(vehicle).start()
+            history = PoseHistory(vehicle, clock=clock).start()
             try:
                 code = _record(args, lens, nest, camera, history, vehicle, stop, learner)
             finally:
@@ -190,7 +203,7 @@ def _record(args: argparse.Namespace, lens: Any, nest: tuple[float, float] | Non
     and put in `learner_out` (the caller finishes it once the camera is released)."""
     start = None
     while start is None and not stop.is_set():
-        start = history.pose_at(vehicle.clock.now() - 0.1)
+        start = history.pose_at(history.clock() - 0.1)
         stop.wait(0.05)
     if start is None:
         return ExitCode.OK
@@ -229,6 +242,7 @@ def _record_frames(args: argparse.Namespace, camera: Any, history: PoseHistory,
                    writer: FlightWriter, stop: threading.Event, learner: Any) -> int:
     kept = skipped = stale = 0
     last_t: float | None = None
+    last_host_t = -math.inf
     last_kept: FlightPose | None = None
     with writer:
         while not stop.is_set() and not (args.max_frames and kept >= args.max_frames):
@@ -243,10 +257,14 @@ def _record_frames(args: argparse.Namespace, camera: Any, history: PoseHistory,
                 print(f"{PROG}: {e}", file=sys.stderr)
                 continue
             last_t = frame.t_capture_s
-            pose = history.wait_pose(frame.t_capture_s, timeout_s=0.5, clock=camera.clock)
+            pose = history.wait_pose(frame.t_capture_s, timeout_s=0.5)
             if pose is None or not far_enough(pose, last_kept, args.min_spacing_m):
                 skipped += 1
                 continue
+            # poses.csv on the host's clock (as the mission's waypoint times): the link
+            # clock is this process's own
+            last_host_t = max(last_host_t, history.to_host(pose.t_s))
+            pose = dataclasses.replace(pose, t_s=last_host_t)
             try:
                 writer.append(frame.image, pose)
             except FlightError as e:  # e.g. the camera's size is not the calibration's

@@ -101,6 +101,13 @@ class LinkClock:
         with self._lock:
             return self._link_at(wall_s)
 
+    def to_wall(self, link_s: float) -> float:
+        """The host's `time.monotonic()` at link time `link_s` (the inverse of `at_wall`)."""
+        with self._lock:
+            if self._anchor is None or self._last is None or self._rate <= 0:
+                return link_s if self._last is None else self._last[0]
+            return self._last[0] + (link_s - self._link_at(self._last[0])) / self._rate
+
     def at_boot(self, boot_s: float) -> float | None:
         """The link time of the autopilot's time since boot `boot_s` (None before a
         time_boot_ms has been observed)."""

@@ -98,6 +98,7 @@ class CampaignConfig:
     onboard_args: tuple[str, ...] = ()
     method: str = "view"
     autopilot: str | None = None     # an external autopilot's udpin: URL: the runs in turn
+    speedup: float = 1.0             # homing-sitl run --speedup (docs/sitl.md)
 
     def __post_init__(self) -> None:
         checks = [
@@ -128,7 +129,8 @@ class CampaignConfig:
                              camera_fps=self.camera_fps, quiet=self.quiet,
                              onboard_args=self.onboard_args, method=self.method,
                              learning_conditions=self.learning_conditions,
-                             homing_conditions=self.homing_conditions, autopilot=self.autopilot)
+                             homing_conditions=self.homing_conditions, autopilot=self.autopilot,
+                             speedup=self.speedup)
 
 
 def starting_points_ne(count: int, radius_m: float) -> NDArray[np.float64]:
@@ -511,7 +513,7 @@ def run(args: argparse.Namespace) -> int:
             camera_fps=args.camera_fps, drift=args.drift,
             jobs=1 if args.autopilot else args.jobs, autopilot=args.autopilot,
             executor=args.executor, address=args.address, quiet=args.quiet,
-            method=args.method,
+            method=args.method, speedup=args.speedup,
             learning_conditions=conditions_pair(args)[0],
             homing_conditions=conditions_pair(args)[1])
     except ValueError as e:

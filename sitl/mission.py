@@ -112,6 +112,7 @@ class MissionConfig:
     method: str = "view"
     autopilot: str | None = None           # an external autopilot's udpin: URL (no stub)
     pattern_points: int | None = None      # fly only the pattern's first N points
+    speedup: float = 1.0                   # homing-sitl run --speedup (docs/sitl.md)
 
     def __post_init__(self) -> None:
         checks = [
@@ -132,6 +133,10 @@ class MissionConfig:
             (0.3 <= self.altitude_m <= 20, f"--altitude {self.altitude_m}: 0.3 to 20 m"),
             (0 <= self.learning_speed_mps <= 3,
              f"--learning-speed {self.learning_speed_mps}: 0 (hover) to 3 m/s"),
+            (math.isfinite(self.speedup) and 0 < self.speedup <= 100,
+             f"--speedup {self.speedup}: must be > 0 and at most 100"),
+            (self.autopilot is None or self.speedup == 1.0,
+             "--speedup with --autopilot: the external autopilot keeps its own clock"),
         ]
         if self.pattern_points is not None:
             checks.append((self.pattern_points >= 3,
@@ -218,6 +223,7 @@ def start_sitl(folder: Path, cfg: MissionConfig, *, drift: str, start_enu_m: tup
     sitl = SitlProcess("--truth", str(folder / "truth.jsonl"), "--calib-out",
                        str(folder / "calib.yaml"), "--drift", drift,
                        *(["--conditions", conditions] if conditions != "clear" else []),
+                       *(["--speedup", f"{cfg.speedup:g}"] if cfg.speedup != 1.0 else []),
                        world=str(world_file) if world_file else cfg.world, seed=cfg.seed,
                        start=start_enu_m, yaw_deg=yaw_deg, peers=peers,
                        camera_size=cfg.camera_size, camera_fps=cfg.camera_fps, truth=False,
@@ -278,7 +284,8 @@ class Waypoint:
 def fly_learning_pattern(gcs: GcsDriver, offsets_ne: NDArray[np.float64], altitude_m: float,
                          dwell_s: float, say: Callable[[str], None]) -> list[Waypoint]:
     """Hover at each point (yaw north), long enough for the camera to deliver a settled
-    frame; returns when the vehicle arrived and left each point."""
+    frame (`dwell_s` on the wall: the caller divides simulated seconds by the speedup);
+    returns when the vehicle arrived and left each point."""
     visited = []
     t0 = time.monotonic()
     for i, (north, east) in enumerate(offsets_ne):
@@ -301,10 +308,12 @@ def _path_speed_m_s(distance_from_nest_m: float, cruise_m_s: float) -> float:
 
 def fly_learning_path(gcs: GcsDriver, offsets_ne: NDArray[np.float64], altitude_m: float,
                       cruise_m_s: float, say: Callable[[str], None],
-                      lookahead_m: float = 0.6, rate_hz: float = 10.0) -> list[Waypoint]:
+                      lookahead_m: float = 0.6, rate_hz: float = 10.0,
+                      speedup: float = 1.0) -> list[Waypoint]:
     """Fly through the points without stopping (yaw north): a carrot moves along the
     polyline at the local speed, never more than `lookahead_m` ahead of the vehicle. Each
-    point's window is when the vehicle was closest to it (for the view selection)."""
+    point's window is when the vehicle was closest to it (for the view selection). Speeds,
+    the rate and the window are per simulated second: `speedup` times the wall's."""
     pts = np.asarray(offsets_ne, dtype=np.float64)
     seg = np.hypot(*np.diff(pts, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
@@ -331,7 +340,7 @@ def fly_learning_path(gcs: GcsDriver, offsets_ne: NDArray[np.float64], altitude_
         speed = _path_speed_m_s(float(np.hypot(*at(carrot))), cruise_m_s)
         ahead = float(np.hypot(*(at(carrot) - here)))
         if ahead < lookahead_m:
-            carrot = min(total, carrot + speed * (now - last))
+            carrot = min(total, carrot + speed * speedup * (now - last))
         last = now
         target = at(carrot)
         gcs.goto(NedTarget(float(target[0]), float(target[1]), -altitude_m, 0.0))
@@ -341,9 +350,9 @@ def fly_learning_path(gcs: GcsDriver, offsets_ne: NDArray[np.float64], altitude_
             next_report += 10
         if carrot >= total and ahead < WAYPOINT_TOL_M:
             break
-        time.sleep(1.0 / rate_hz)
+        time.sleep(1.0 / (rate_hz * speedup))
     gcs.wait_arrived(NedTarget(*pts[-1], -altitude_m, 0.0), WAYPOINT_TOL_M, timeout_s=30.0)
-    window_s = 0.5
+    window_s = 0.5 / speedup
     return [Waypoint(float(n), float(e), t - window_s, t + window_s)
             for (n, e), (_, t) in zip(pts, best, strict=True)]
 
@@ -390,7 +399,8 @@ def hover_for_nest_view(gcs: GcsDriver, recorder: ToolProcess, recorded: Path,
     view needs. Call it with the recorder already recording (`wait_recorded` before the
     takeoff): it keeps a frame per --min-spacing-m of motion, so its last one is within that
     of where the vehicle settled. The nest's window for the view selection: from the first
-    frame within WAYPOINT_TOL_M of the nest (or the arrival) to the end of the hover."""
+    frame within WAYPOINT_TOL_M of the nest (or the arrival) to the end of the hover.
+    `dwell_s` on the wall (the caller divides simulated seconds by the speedup)."""
     target = NedTarget(0.0, 0.0, -altitude_m, 0.0)
     gcs.wait_arrived(target, WAYPOINT_TOL_M, timeout_s=30.0)
     t_arrived = time.monotonic()
@@ -511,16 +521,19 @@ def stage_learning(cfg: MissionConfig, world: World, say: Progress) -> dict[str,
                 say("recording; taking off")
                 gcs.guided_takeoff(cfg.altitude_m)
                 nest_wp = hover_for_nest_view(gcs, recorder, folder / "recorded",
-                                              cfg.altitude_m)
+                                              cfg.altitude_m,
+                                              dwell_s=1.0 / cfg.speedup)
                 say(f"the nest's view recorded ({nest_wp.t_left_s - nest_wp.t_arrived_s:.0f} s"
                     f" over the nest); flying the {cfg.pattern} ({len(offsets)} points)")
                 t_start = time.monotonic()
                 if cfg.learning_speed_mps > 0:
                     flown = fly_learning_path(gcs, offsets, cfg.altitude_m,
-                                              cfg.learning_speed_mps, say)
+                                              cfg.learning_speed_mps, say,
+                                              speedup=cfg.speedup)
                 else:
-                    flown = fly_learning_pattern(gcs, offsets, cfg.altitude_m,
-                                                 dwell_s=1.5 / cfg.camera_fps, say=say)
+                    flown = fly_learning_pattern(
+                        gcs, offsets, cfg.altitude_m,
+                        dwell_s=1.5 / cfg.camera_fps / cfg.speedup, say=say)
                 t_end = time.monotonic()
                 waypoints = with_nest_view(flown, nest_wp)
                 gcs.goto(NedTarget(0.0, 0.0, -cfg.altitude_m, 0.0))
@@ -865,6 +878,10 @@ def add_mission_arguments(p: argparse.ArgumentParser, method: str = "view") -> N
     p.add_argument("--camera-size", type=int, default=480, metavar="PX",
                    help="raw camera frame size of the SITL lens (480)")
     p.add_argument("--camera-fps", type=float, default=15.0, help="SITL camera rate (15)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="N",
+                   help="the SITL runs N times faster than the wall (homing-sitl run "
+                        "--speedup; the ground-station script's speeds and dwells follow; "
+                        "default 1)")
     p.add_argument("--drift", default="paper", metavar="SPEC",
                    help="odometry drift of the homing flight (homing-sitl run --drift; paper)")
     p.add_argument("--train-seed", type=int, default=0, help="homing-train --seed (0)")
@@ -930,7 +947,7 @@ def config_from_args(args: argparse.Namespace) -> MissionConfig:
         camera_size=args.camera_size, camera_fps=args.camera_fps,
         altitude_m=args.altitude, keep_recording=args.keep_recording,
         learning_speed_mps=args.learning_speed, quiet=args.quiet, method=args.method,
-        autopilot=args.autopilot, pattern_points=args.pattern_points,
+        autopilot=args.autopilot, pattern_points=args.pattern_points, speedup=args.speedup,
         learning_conditions=conditions_pair(args)[0], homing_conditions=conditions_pair(args)[1])
 
 

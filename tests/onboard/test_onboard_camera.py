@@ -135,6 +135,26 @@ def test_capture_time_falls_back_to_arrival_off_our_clock() -> None:
     assert capture_time({}, b"\xff\xd8", now) == now
 
 
+def test_a_stamp_on_the_autopilots_clock_maps_through_the_link_clock() -> None:
+    """The SITL's X-Capture-Time-Boot (or its JPEG comment) at --speedup 4: onto the link
+    clock, which the telemetry is on too; the wall stamp (another rate) is not used then."""
+    from homing.firmware_bridge import LinkClock
+
+    wall = [500.0]
+    clock = LinkClock(lambda: wall[0])
+    for i in range(41):                                  # time_boot_ms at 4x the wall
+        wall[0] = 500.0 + 0.1 * i
+        clock.observe(round(1000 * (20.0 + 0.4 * i)), wall[0])
+    arrival = clock.now()                                # link time 516.0 (boot 36.0)
+    headers = {"x-capture-time-boot": "35.8", "x-capture-time-monotonic": "503.95"}
+    assert capture_time(headers, b"\xff\xd8", arrival, clock.at_boot) == pytest.approx(515.8)
+    comment = b"capture_time_monotonic=503.95 capture_time_boot=35.6 seq=3"
+    jpeg = b"\xff\xd8\xff\xfe" + (len(comment) + 2).to_bytes(2, "big") + comment
+    assert capture_time({}, jpeg, arrival, clock.at_boot) == pytest.approx(515.6)
+    # without a boot clock (a plain camera reader) the wall stamp, as before
+    assert capture_time(headers, b"\xff\xd8", 504.0) == 503.95
+
+
 def test_jpeg_comment_time_is_read_before_the_scan() -> None:
     ok, buf = cv2.imencode(".jpg", np.zeros((8, 8), np.uint8))
     data = buf.tobytes()

@@ -203,6 +203,12 @@ class _History:
     def wait_pose(self, t_s: float, timeout_s: float) -> FlightPose:
         return self.pose_at(t_s)
 
+    def clock(self) -> float:
+        return 100.0
+
+    def to_host(self, t_s: float) -> float:
+        return t_s
+
 
 class _Camera:
     """`n` noise frames 1 s apart, then the end of the source (a stop, as a signal gives,
