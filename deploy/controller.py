@@ -45,6 +45,7 @@ from homing.deploy.decisions import (
     readiness,
     step_origin,
     telemetry_refusal,
+    yaw_at,
 )
 from homing.deploy.engine import BlankView, InferenceRefused
 from homing.deploy.formats.homing_log import FrameStore, HomingLog
@@ -101,6 +102,10 @@ class ControllerConfig:
     settle_tol_m: float = 0.05
     settle_speed_m_s: float = 0.05
     settle_timeout_s: float = 8.0
+    # settled also needs the yaw within this of the step's (None: the position alone, so a
+    # look may come while the vehicle still turns; its yaw is then taken at the frame's
+    # capture time, decisions.yaw_at)
+    settle_yaw_tol_deg: float | None = None
     # the next step starts at the last target when the estimate is within this of it
     # (decisions.step_origin); farther off (wind, a pilot's nudge) at the estimate
     step_origin_tol_m: float = 0.1
@@ -125,6 +130,9 @@ class ControllerConfig:
         if not self.settle_tol_m > 0 or not self.settle_speed_m_s > 0:
             raise ValueError(f"settle tolerance and speed must be positive, got "
                              f"{self.settle_tol_m} m, {self.settle_speed_m_s} m/s")
+        if self.settle_yaw_tol_deg is not None and not 0 < self.settle_yaw_tol_deg <= 180:
+            raise ValueError(f"--settle-yaw must be in (0, 180] degrees, got "
+                             f"{self.settle_yaw_tol_deg}")
         if not 0 <= self.step_origin_tol_m <= self.step_m:
             raise ValueError(f"step origin tolerance must be in [0, step_m = {self.step_m}] m, "
                              f"got {self.step_origin_tol_m}")
@@ -334,8 +342,11 @@ class HomingController:
             if target is not None:
                 goal = PositionTarget(north_m=target[0], east_m=target[1],
                                       down_m=self._down_m, yaw_rad=target[2])
+                yaw_tol = self.cfg.settle_yaw_tol_deg
                 if self.vehicle.wait_settled(goal, self.cfg.settle_tol_m, 0.25,
-                                             max_speed_m_s=self.cfg.settle_speed_m_s):
+                                             max_speed_m_s=self.cfg.settle_speed_m_s,
+                                             yaw_tol_rad=None if yaw_tol is None
+                                             else math.radians(yaw_tol)):
                     return self.clock(), True
             else:
                 self._sleep(0.1)
@@ -369,7 +380,7 @@ class HomingController:
                 continue
             self._last_look_frame = frame
             try:
-                look = self.pipeline.look(frame.image, tel.yaw_rad)
+                look = self.pipeline.look(frame.image, yaw_at(tel, frame.t_capture_s))
             except (BlankView, FrameError) as e:  # the camera shows no scene: a camera fault
                 self._camera_fault(record, f"camera: no usable view ({e})", camera_ok_s, frame)
                 self._sleep(0.2)   # until it comes back (sun, dark), without spinning

@@ -15,7 +15,7 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
-from homing.deploy.conventions import homing_step
+from homing.deploy.conventions import homing_step, wrap_angle
 from homing.deploy.pipeline import Look
 from homing.deploy.refine import ViewHoming, decide_by_view
 from homing.deploy.vehicle_link import TelemetryLike
@@ -32,6 +32,24 @@ def telemetry_refusal(tel: TelemetryLike, max_position_age_s: float = 1.0) -> st
     if tel.yaw_rad is None:
         return "no attitude (yaw) yet"
     return None
+
+
+MAX_YAW_EXTRAPOLATION_S: Final = 0.5   # farther from the last ATTITUDE: its yaw as it is
+
+
+def yaw_at(tel: TelemetryLike, t_s: float) -> float | None:
+    """The vehicle's yaw at `t_s` (a frame's capture time, on the telemetry's clock): the last
+    ATTITUDE's yaw carried over the time between at its yaw rate. A look is often taken while
+    the vehicle still turns; the snapshot's yaw is then later than the frame by the look's
+    latency (N times longer in the vehicle's seconds at a SITL's --speedup N)."""
+    if tel.yaw_rad is None:
+        return None
+    if tel.yaw_rate_rad_s is None or tel.attitude_t_s is None:
+        return tel.yaw_rad
+    dt = t_s - tel.attitude_t_s
+    if not abs(dt) <= MAX_YAW_EXTRAPOLATION_S:
+        return tel.yaw_rad
+    return float(wrap_angle(tel.yaw_rad + tel.yaw_rate_rad_s * dt))
 
 
 def readiness(tel: TelemetryLike, max_position_age_s: float = 1.0,

@@ -104,6 +104,9 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step-origin-tol", type=float, default=0.1, metavar="M",
                    help="start the next step at the last target when the estimate is within "
                         "M m of it, else where the vehicle is (0.1)")
+    p.add_argument("--settle-yaw", type=float, default=None, metavar="DEG",
+                   help="...and within DEG of the step's yaw (default: the position alone; a "
+                        "look may then come while the vehicle still turns)")
     p.add_argument("--settle-timeout", type=float, default=8.0, metavar="S",
                    help="look anyway after S s without settling (8)")
     p.add_argument("--arrival-window", type=int, default=6, metavar="K",
@@ -148,6 +151,7 @@ def controller_config(args: argparse.Namespace) -> ControllerConfig:
             inbound_speed_m_s=args.inbound_speed, max_frame_age_s=args.max_frame_age,
             camera_lost_s=args.camera_lost, settle_tol_m=args.settle_tol,
             settle_speed_m_s=args.settle_speed, settle_timeout_s=args.settle_timeout,
+            settle_yaw_tol_deg=args.settle_yaw,
             step_origin_tol_m=args.step_origin_tol,
             arrival=ArrivalTest(window=args.arrival_window, radius_m=args.arrival_radius,
                                 max_mean_vector=args.arrival_vector),

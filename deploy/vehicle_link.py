@@ -23,6 +23,8 @@ class TelemetryLike(Protocol):
     east_m: float | None
     down_m: float | None
     yaw_rad: float | None
+    yaw_rate_rad_s: float | None  # with yaw_rad: the yaw at a frame's capture time
+    attitude_t_s: float | None   # arrival of the last ATTITUDE (the link clock)
     origin_known: bool
     position_age_s: float
     link_ok: bool
@@ -30,7 +32,8 @@ class TelemetryLike(Protocol):
 
 class PoseTelemetry(Protocol):
     """The telemetry snapshot fields the recorder reads: the pose and when each part of it
-    arrived (time.monotonic() seconds), and who sent it."""
+    arrived (on the link clock: the autopilot's time, firmware_bridge/clock.py), and who sent
+    it."""
 
     t_s: float                   # when the snapshot was taken
     north_m: float | None
@@ -38,7 +41,6 @@ class PoseTelemetry(Protocol):
     down_m: float | None
     yaw_rad: float | None
     position_t_s: float | None   # arrival of the last LOCAL_POSITION_NED (None: never)
-    attitude_t_s: float | None   # arrival of the last ATTITUDE
     autopilot: str               # 'ardupilot' | 'px4' | 'generic'
     system_id: int
 
@@ -98,9 +100,10 @@ class VehicleLink(Protocol):
         ...
 
     def wait_settled(self, target: PositionTarget, tol_m: float, timeout_s: float, *,
-                     max_speed_m_s: float = 0.2) -> bool:
+                     max_speed_m_s: float = 0.2, yaw_tol_rad: float | None = None) -> bool:
         """True once telemetry puts the vehicle within `tol_m` of `target`, slower than
-        `max_speed_m_s` (LOCAL_POSITION_NED's velocity)."""
+        `max_speed_m_s` (LOCAL_POSITION_NED's velocity) and, if given, within `yaw_tol_rad`
+        of its yaw."""
         ...
 
     def status_text(self, text: str, severity: int) -> None:

@@ -118,6 +118,7 @@ class _State:
     east_m_s: float | None = None
     down_m_s: float | None = None
     yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
     origin_known: bool = False
     heartbeat_t_s: float | None = None
     position_t_s: float | None = None
@@ -177,6 +178,7 @@ class TelemetryCache:
             elif kind == "ATTITUDE":
                 self._boot_time(int(msg.time_boot_ms), up)
                 s.yaw_rad = _f(msg.yaw) if math.isfinite(msg.yaw) else None
+                s.yaw_rate_rad_s = _f(msg.yawspeed) if math.isfinite(msg.yawspeed) else None
                 s.attitude_t_s = now
             elif kind == "GPS_GLOBAL_ORIGIN":
                 s.origin_known = True
@@ -263,7 +265,7 @@ class TelemetryCache:
                 attitude_age_s=age(s.attitude_t_s, "attitude"),
                 heard_age_s=age(s.heard_t_s, "heard"), link_ok=link_ok, link_losses=link_losses,
                 pilot_override=pilot_override, homing_active=homing_active,
-                battery_voltage_v=s.battery_voltage_v,
+                yaw_rate_rad_s=s.yaw_rate_rad_s, battery_voltage_v=s.battery_voltage_v,
                 battery_remaining_pct=s.battery_remaining_pct,
                 last_heard_t_s=MappingProxyType(dict(s.last_heard)),
                 status_texts=tuple(s.texts), dropped_unsigned=dropped_unsigned,

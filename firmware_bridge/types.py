@@ -278,6 +278,7 @@ class Telemetry:
     bad_data: int = 0
     ignored_other_peers: int = 0    # udpin: datagrams from an address that is not the peer
     udp_peer: str | None = None     # udpin: "HOST:PORT" the link hears and answers (None: none)
+    yaw_rate_rad_s: float | None = None   # ATTITUDE's yawspeed (body z rate), with yaw_rad
 
     @property
     def position_known(self) -> bool:

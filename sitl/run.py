@@ -44,6 +44,7 @@ AUTOPILOTS = ("ardupilot", "px4")
 DEFAULT_ORIGINS = {"ardupilot": "-35.363262,149.165237,584", "px4": "47.397742,8.545594,488"}
 MIN_CAMERA_HEIGHT_M = 0.05
 MAX_SPEEDUP = 100.0
+CAMERA_LEAD_FRAMES = 1.5   # simulated time runs at most this many frames past the camera's
 
 
 class RunError(Exception):
@@ -315,6 +316,8 @@ def _start_camera(args: argparse.Namespace, world: Any, autopilot: Autopilot, tr
         with autopilot.lock:  # the pose and its (simulated) time, sampled together
             s = autopilot.truth()
             t = autopilot.vehicle.t_s
+        if args.camera_fps > 0:   # the camera keeps step at --speedup (sim_clock.py)
+            clock.hold_at(t + CAMERA_LEAD_FRAMES / args.camera_fps)
         east, north = truth_enu(s)
         # noise seeded by the frame's number, wind by the time since boot
         tilt = (s.roll_rad, s.pitch_rad) if args.camera_attitude else (0.0, 0.0)

@@ -162,3 +162,11 @@ class TcpRelay:
 @pytest.fixture
 def tcp_relay():
     return TcpRelay
+
+
+@pytest.fixture(scope="session")
+def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A model trained once per session for the SITL tests (onboard_sitl_support)."""
+    from onboard_sitl_support import train_small_model
+
+    return train_small_model(tmp_path_factory.mktemp("model"))

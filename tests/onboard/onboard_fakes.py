@@ -16,6 +16,7 @@ class Tel:
     east_m: float | None = 0.0
     down_m: float | None = -2.0
     yaw_rad: float | None = 0.0
+    yaw_rate_rad_s: float | None = None
     origin_known: bool = True
     position_age_s: float = 0.05
     link_ok: bool = True
@@ -86,7 +87,8 @@ class FakeVehicle:
         self.tel = replace(self.tel, mode=mode)
         return ACCEPTED
 
-    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2) -> bool:
+    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2,
+                     yaw_tol_rad: float | None = None) -> bool:
         return True
 
     def status_text(self, text: str, severity: int) -> None:

@@ -24,6 +24,7 @@ from homing.deploy.decisions import (
     override_reason,
     plan_step,
     readiness,
+    yaw_at,
 )
 from homing.deploy.formats.cli import ExitCode
 from homing.deploy.formats.homing_log import HomingLog, read_log
@@ -366,3 +367,18 @@ def test_every_outcome_the_controller_returns_has_an_exit_code() -> None:
         "safety": 3, "refused": 3, "max_steps": 3, "camera_lost": 3}
     with pytest.raises(ValueError, match="'landed'"):
         exit_code("landed")
+
+
+def test_the_gaze_is_the_yaw_at_the_frames_capture_time() -> None:
+    """A look while the vehicle turns: the yaw the frame was captured at, carried back from
+    the last ATTITUDE at its yaw rate (the snapshot is later than the frame by the look's
+    latency, N times longer in simulated seconds at --speedup N)."""
+    from dataclasses import replace
+
+    tel = replace(Tel(north_m=0.0, east_m=0.0), yaw_rad=3.1, yaw_rate_rad_s=1.0,
+                  attitude_t_s=100.0)
+    assert yaw_at(tel, 99.9) == pytest.approx(3.0)
+    assert yaw_at(tel, 100.2) == pytest.approx(3.3 - 2 * math.pi)      # wrapped
+    assert yaw_at(tel, 90.0) == 3.1                # too far from the ATTITUDE: as it is
+    assert yaw_at(replace(tel, yaw_rate_rad_s=None), 99.9) == 3.1
+    assert yaw_at(replace(tel, yaw_rad=None), 99.9) is None

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from onboard_sitl_support import finish, steps_sent, truth
+from onboard_sitl_support import console, finish, steps_sent, truth
 
 from homing.deploy.formats.homing_log import read_log
 from homing.deploy.formats.learning_flight import read_flight
@@ -32,34 +32,6 @@ WORLD, SEED, SIZE, ALT_M = "landmarks", 1, 240, 1.89
 NEST_ENU = tuple(build_world(WORLD, seed=SEED).nest_enu_m)
 START_OFFSET_EN = (-2.0, -1.5)    # (east, north) metres from the nest: 2.5 m away
 START_NE = (0.0, 0.0)             # the start is the EKF origin (local NED)
-
-
-def _console(module: str, func: str, argv: list[str], cwd: Path, timeout_s: float
-             ) -> subprocess.CompletedProcess:
-    """Run a console script's entry point in a fresh interpreter (as the installed script)."""
-    code = f"import sys; from {module} import {func}; sys.exit({func}({argv!r}))"
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=timeout_s, cwd=cwd)
-
-
-@pytest.fixture(scope="session")
-def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A model trained once per session on a small rendered learning flight (4 x 4 locations
-    1.5 m apart around the nest, 240 px frames: the SITL camera's calibration), one epoch of
-    the fast preset (5,400 samples: the test budget)."""
-    tmp = tmp_path_factory.mktemp("model")
-    steps = [
-        ("homing.sitl.cli", "main", ["learning-flight", "--world", WORLD, "--seed", str(SEED),
-                                     "--pattern", "grid", "--spacing", "1.5", "--grid-size", "6",
-                                     "--size", str(SIZE), "--out", "flight"]),
-        ("homing.train.cli", "train_main", ["flight", "--out", "run", "--preset", "fast",
-                                            "--epochs", "1", "--quiet"]),
-        ("homing.train.export_cli", "main", ["run", "--out", "model.onnx"]),
-    ]
-    for module, func, argv in steps:
-        result = _console(module, func, argv, tmp, 150)
-        assert result.returncode == 0, f"{module} {argv}: {result.stderr[-2000:]}"
-    return tmp / "model.onnx"
 
 
 class Pilot:
@@ -252,8 +224,8 @@ def test_recorded_flight_cut_by_sigkill_trains(sitl, pilot, tmp_path: Path) -> N
     assert pos[:, 0].min() > -0.3 and pos[:, 0].max() > 0.7 and pos[:, 1].max() > 0.7
     times = [p.t_s for p in flight.poses]
     assert times == sorted(times)
-    result = _console("homing.train.cli", "train_main",
-                      [str(out), "--out", str(tmp_path / "run"), "--preset", "fast",
-                       "--epochs", "1", "--quiet"], tmp_path, 120)
+    result = console("homing.train.cli", "train_main",
+                     [str(out), "--out", str(tmp_path / "run"), "--preset", "fast",
+                      "--epochs", "1", "--quiet"], tmp_path, 120)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "run" / "model.pt").exists()

@@ -72,7 +72,8 @@ class ShortVehicle(FakeVehicle):
             n, e = n + self.push_ne[0], e + self.push_ne[1]
         self.tel = replace(self.tel, north_m=n, east_m=e)
 
-    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2) -> bool:
+    def wait_settled(self, target, tol_m, timeout_s, *, max_speed_m_s: float = 0.2,
+                     yaw_tol_rad: float | None = None) -> bool:
         self.settle_asks.append((tol_m, max_speed_m_s))
         return True
 

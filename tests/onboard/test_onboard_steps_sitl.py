@@ -11,18 +11,14 @@ wall-clock time: the flights are bounded by their step count and a generous time
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from onboard_sitl_support import untrained_model
+from onboard_sitl_support import full_steps_flight, untrained_model
 
 from homing.deploy.formats.homing_log import read_log
-from homing.firmware_bridge import LinkConfig, MavlinkLink
 from homing.sitl.process import SitlProcess
 from homing.sitl.world import build_world
 
@@ -30,19 +26,6 @@ pytestmark = pytest.mark.slow
 
 WORLD, SEED, SIZE, ALT_M, STEP_M, STEPS = "landmarks", 1, 240, 1.89, 0.25, 10
 NEST_ENU = tuple(build_world(WORLD, seed=SEED).nest_enu_m)
-
-
-def _airborne(url: str) -> MavlinkLink:
-    v = MavlinkLink.connect(LinkConfig(url=url))
-    deadline = time.monotonic() + 30
-    while v.telemetry().north_m is None:
-        assert time.monotonic() < deadline, "no position from the SITL"
-        time.sleep(0.1)
-    assert v.set_mode("GUIDED").accepted and v.arm().accepted and v.takeoff(ALT_M).accepted
-    while -(v.telemetry().down_m or 0.0) < ALT_M - 0.1:
-        assert time.monotonic() < deadline, "takeoff did not complete"
-        time.sleep(0.05)
-    return v
 
 
 def fly(vehicle_model: str, tmp: Path, *onboard_args: str) -> list[dict]:
@@ -55,18 +38,9 @@ def fly(vehicle_model: str, tmp: Path, *onboard_args: str) -> list[dict]:
         model = tmp / "model.onnx"
         if not model.exists():
             untrained_model(calib, model)
-        pilot = _airborne(sitl.peer_urls[1])
-        pilot.end_homing()
         log = tmp / f"homing-{vehicle_model}-{len(onboard_args)}.jsonl"
-        argv = [sys.executable, "-m", "homing.deploy.onboard", "--mavlink", sitl.peer_urls[0],
-                "--camera", sitl.camera_url, "--model", str(model), "--calib", str(calib),
-                "--log", str(log), "--step-m", str(STEP_M), "--max-steps", str(STEPS),
-                "--min-confidence", "0", "--arrival-window", str(STEPS + 5),
-                # the first frames of a fresh SITL camera can take seconds on a loaded machine
-                "--camera-lost", "60", *onboard_args]
-        result = subprocess.run(argv, capture_output=True, text=True, timeout=240)
-        pilot.set_mode("LOITER")
-        pilot.close()
+        result = full_steps_flight(sitl, model, calib, log, alt_m=ALT_M, step_m=STEP_M,
+                                   steps=STEPS, extra=onboard_args, timeout_s=240)
     assert result.returncode == 3, result.stderr[-2000:]      # max_steps: all steps flown
     return [r for r in read_log(log) if r["event"] == "step"]
 

@@ -59,6 +59,33 @@ def test_a_loop_that_falls_behind_slows_simulated_time_down() -> None:
     assert clock.behind_s == pytest.approx(0.2 - MAX_WALL_STEP_S)
 
 
+def test_the_camera_holds_simulated_time_until_its_frame_or_the_hold_lapses() -> None:
+    """A camera slower than N times its rate: simulated time waits at the hold (a frame and a
+    half past the frame being rendered) instead of running away from the camera; a hold that
+    is never renewed (nobody watching, a stalled renderer) lapses after HOLD_WALL_S."""
+    wall = FakeWall()
+    clock = SimClock(4.0, wall)
+    start = clock.now()
+    clock.hold_at(start + 0.1)
+    for _ in range(20):                        # 0.2 s of wall: 0.8 s unheld
+        wall.t += 0.01
+        clock.advance()
+    assert clock.now() == pytest.approx(start + 0.1)
+    clock.hold_at(start + 0.3)                 # the next frame: on to its hold
+    for _ in range(20):
+        wall.t += 0.01
+        clock.advance()
+    assert clock.now() == pytest.approx(start + 0.3)
+    for _ in range(60):                        # no frame for 0.6 s of wall: the hold lapses
+        wall.t += 0.01
+        clock.advance()
+    assert clock.now() > start + 0.3
+    assert SimClock(1.0, wall).exact           # speedup 1: the wall never waits
+    exact = SimClock(1.0, wall)
+    exact.hold_at(0.0)
+    assert exact.now() == wall.t
+
+
 class FakeHub:
     """The hub `serve` polls: each poll lets the fake wall run on by its timeout (or
     `stall_s`); stops after `wall_s`."""
