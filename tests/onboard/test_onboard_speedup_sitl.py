@@ -9,8 +9,11 @@ than the flight), so that each flight is its full number of steps. Each look wai
 turn too (--settle-yaw): a look taken while the vehicle still turns sees it at an instant set
 by the onboard process's reaction time, which no speedup-independent (or load-independent)
 test can pin. Nothing is asserted on wall-clock time: the flights are bounded by their step
-count and a generous timeout. The two flights are not bit-identical (the camera samples the
-hovering vehicle at slightly different instants), hence the tolerances.
+count and a generous timeout. The two flights are not bit-identical: the stub's seeded settle
+errors and hover wobble are drawn on simulated time, and the onboard process's setpoints and
+looks reach it at other simulated instants at 4x (its reaction time is wall time). Measured:
+two flights at 1x differ by up to 1.8 deg per step direction; 1x against 4x by up to 5.8 deg
+(three pairs), the final true positions by 2-3 cm. Hence 10 deg and 10 cm.
 """
 
 from __future__ import annotations
@@ -70,8 +73,8 @@ def test_speedup_4_homes_as_speedup_1(flights) -> None:
     assert all(s["settled"] for s in steps1 + steps4)     # each look waited for the vehicle
     for a, b in zip(steps1, steps4, strict=True):   # the step directions
         turn = math.remainder(a["command"]["yaw_rad"] - b["command"]["yaw_rad"], math.tau)
-        assert abs(math.degrees(turn)) < 5.0
-        assert math.dist(a["step_from_ne"], b["step_from_ne"]) < 0.05
+        assert abs(math.degrees(turn)) < 10.0
+        assert math.dist(a["step_from_ne"], b["step_from_ne"]) < 0.1
     # frames on the link clock: as fresh, in the vehicle's seconds, at 4x as at 1x
     assert max(s["frame_age_s"] for s in steps4) < 0.5
     gap = math.hypot(last1["east_m"] - last4["east_m"], last1["north_m"] - last4["north_m"])
