@@ -165,3 +165,20 @@ def test_the_camera_stamps_frames_on_the_wall_and_on_the_autopilots_clock() -> N
 def test_speedup_is_checked() -> None:
     with pytest.raises(ValueError, match="speedup"):
         SimClock(0.0)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--speedup", "0"], "--speedup 0: must be > 0"),
+    (["--speedup", "nan"], "--speedup nan: must be > 0"),
+    (["--speedup", "4", "--fault-log", "f.jsonl"], "not with --speedup"),
+])
+def test_bad_speedup_is_one_line_naming_the_option(argv: list[str], message: str,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from homing.sitl import run
+
+    p = argparse.ArgumentParser()
+    run.add_arguments(p)
+    assert run.run(p.parse_args(["--no-camera", "--start", "0,0", *argv])) == 2
+    assert message in capsys.readouterr().err
