@@ -380,7 +380,9 @@ class HomingController:
                 continue
             self._last_look_frame = frame
             try:
-                look = self.pipeline.look(frame.image, yaw_at(tel, frame.t_capture_s))
+                frame_yaw = yaw_at(tel, frame.t_capture_s)
+                record.update(frame_yaw_rad=frame_yaw)   # what replay looks again with
+                look = self.pipeline.look(frame.image, frame_yaw)
             except (BlankView, FrameError) as e:  # the camera shows no scene: a camera fault
                 self._camera_fault(record, f"camera: no usable view ({e})", camera_ok_s, frame)
                 self._sleep(0.2)   # until it comes back (sun, dark), without spinning

@@ -164,7 +164,8 @@ def replay_look(pipeline: Pipeline, image: Any, rec: dict[str, Any], history: Lo
     from homing.deploy.unwarp import FrameError
 
     try:
-        look = pipeline.look(image, rec["yaw_rad"])
+        # the yaw the flight looked with (at the frame's capture time; older logs: telemetry's)
+        look = pipeline.look(image, rec.get("frame_yaw_rad", rec["yaw_rad"]))
     except (InferenceRefused, FrameError) as e:
         return Decision(HOLD, None, None, f"inference refused: {e}", None)
     origin = rec.get("step_from_ne")   # where the flight started its step (step_origin)

@@ -4,7 +4,8 @@ Every line has `event` and `t_s` (host monotonic seconds) and `wall_time` (Unix 
     {"event": "start", ...options...}
     {"event": "phase", "phase": "homing", "reason": "..."}
     {"event": "step", "step": 3, "phase": "homing", "north_m": .., "east_m": .., "down_m": ..,
-     "yaw_rad": .., "gaze_yaw_rad": .., "predicted_rad": .., "confidence": .., "bearing_rad": ..,
+     "yaw_rad": .., "frame_yaw_rad": .., "gaze_yaw_rad": .., "predicted_rad": ..,
+     "confidence": .., "bearing_rad": ..,
      "command": {"north_m": .., "east_m": .., "down_m": .., "yaw_rad": ..} | null,
      "frame_age_s": .., "frame_seq": .., "timings_ms": {...}, "refusal": null | "reason",
      "decision": "step" | "hold" | "arrived", "frame_file": "look-00003.png" (--save-frames),
