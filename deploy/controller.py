@@ -46,6 +46,7 @@ from homing.deploy.decisions import (
     readiness,
     step_origin,
     telemetry_refusal,
+    yaw_at,
 )
 from homing.deploy.engine import BlankView, InferenceRefused
 from homing.deploy.formats.homing_log import FrameStore, HomingLog
@@ -104,6 +105,10 @@ class ControllerConfig:
     settle_tol_m: float = 0.05
     settle_speed_m_s: float = 0.05
     settle_timeout_s: float = 8.0
+    # settled also needs the yaw within this of the step's (None: the position alone, so a
+    # look may come while the vehicle still turns; its yaw is then taken at the frame's
+    # capture time, decisions.yaw_at)
+    settle_yaw_tol_deg: float | None = None
     # the next step starts at the last target when the estimate is within this of it
     # (decisions.step_origin); farther off (wind, a pilot's nudge) at the estimate
     step_origin_tol_m: float = 0.1
@@ -128,6 +133,9 @@ class ControllerConfig:
         if not self.settle_tol_m > 0 or not self.settle_speed_m_s > 0:
             raise ValueError(f"settle tolerance and speed must be positive, got "
                              f"{self.settle_tol_m} m, {self.settle_speed_m_s} m/s")
+        if self.settle_yaw_tol_deg is not None and not 0 < self.settle_yaw_tol_deg <= 180:
+            raise ValueError(f"--settle-yaw must be in (0, 180] degrees, got "
+                             f"{self.settle_yaw_tol_deg}")
         if not 0 <= self.step_origin_tol_m <= self.step_m:
             raise ValueError(f"step origin tolerance must be in [0, step_m = {self.step_m}] m, "
                              f"got {self.step_origin_tol_m}")
@@ -330,7 +338,11 @@ class HomingController:
         """Wait (in short slices, honouring stop and override) until settled at the target,
         or where the vehicle is when there is none (after a hold); returns (time settled or
         gave up, settled?). `settle_yaw`: at the target's yaw too (SETTLE_YAW_TOL_RAD)."""
-        yaw_tol = {"yaw_tol_rad": SETTLE_YAW_TOL_RAD} if settle_yaw and target else {}
+        # the tighter of a near step's own yaw settle and --settle-yaw (None: position only)
+        tols = [SETTLE_YAW_TOL_RAD] if settle_yaw and target else []
+        if self.cfg.settle_yaw_tol_deg is not None:
+            tols.append(math.radians(self.cfg.settle_yaw_tol_deg))
+        yaw_tol = min(tols) if tols else None
         deadline = self.clock() + self.cfg.settle_timeout_s
         while True:
             tel = self._check()
@@ -341,7 +353,7 @@ class HomingController:
                                       down_m=self._down_m, yaw_rad=target[2])
                 if self.vehicle.wait_settled(goal, self.cfg.settle_tol_m, 0.25,
                                              max_speed_m_s=self.cfg.settle_speed_m_s,
-                                             **yaw_tol):
+                                             yaw_tol_rad=yaw_tol):
                     return self.clock(), True
             else:
                 self._sleep(0.1)
@@ -378,7 +390,9 @@ class HomingController:
             attitude = attitude_at_capture(tel, frame.t_capture_s)   # logged whether used or not
             record.update(attitude.log_fields() if attitude else {})
             try:
-                look = self.pipeline.look(frame.image, tel.yaw_rad, attitude)
+                frame_yaw = yaw_at(tel, frame.t_capture_s)
+                record.update(frame_yaw_rad=frame_yaw)   # what replay looks again with
+                look = self.pipeline.look(frame.image, frame_yaw, attitude)
             except (BlankView, FrameError) as e:  # the camera shows no scene: a camera fault
                 self._camera_fault(record, f"camera: no usable view ({e})", camera_ok_s, frame)
                 self._sleep(0.2)   # until it comes back (sun, dark), without spinning

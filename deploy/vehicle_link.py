@@ -23,6 +23,8 @@ class TelemetryLike(Protocol):
     east_m: float | None
     down_m: float | None
     yaw_rad: float | None
+    yaw_rate_rad_s: float | None  # with yaw_rad: the yaw at a frame's capture time
+    attitude_t_s: float | None   # arrival of the last ATTITUDE (the link clock)
     origin_known: bool
     position_age_s: float
     link_ok: bool
@@ -33,7 +35,8 @@ class TelemetryLike(Protocol):
 
 class PoseTelemetry(Protocol):
     """The telemetry snapshot fields the recorder reads: the pose and when each part of it
-    arrived (time.monotonic() seconds), and who sent it."""
+    arrived (on the link clock: the autopilot's time, firmware_bridge/clock.py), and who sent
+    it."""
 
     t_s: float                   # when the snapshot was taken
     north_m: float | None
@@ -41,7 +44,6 @@ class PoseTelemetry(Protocol):
     down_m: float | None
     yaw_rad: float | None
     position_t_s: float | None   # arrival of the last LOCAL_POSITION_NED (None: never)
-    attitude_t_s: float | None   # arrival of the last ATTITUDE
     autopilot: str               # 'ardupilot' | 'px4' | 'generic'
     system_id: int
 

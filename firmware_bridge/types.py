@@ -281,8 +281,10 @@ class Telemetry:
     # ATTITUDE's roll (right wing down +) and pitch (nose up +), radians; None until heard
     roll_rad: float | None = None
     pitch_rad: float | None = None
-    # the last ATTITUDEs as (arrival t_s, roll_rad, pitch_rad), oldest first (about 2 s)
+    # the last ATTITUDEs as (arrival t_s on the link clock, roll_rad, pitch_rad), oldest first
+    # (about 2 s)
     attitudes: tuple[tuple[float, float, float], ...] = ()
+    yaw_rate_rad_s: float | None = None   # ATTITUDE's yawspeed (body z rate), with yaw_rad
 
     @property
     def position_known(self) -> bool:

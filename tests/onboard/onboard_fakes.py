@@ -16,6 +16,7 @@ class Tel:
     east_m: float | None = 0.0
     down_m: float | None = -2.0
     yaw_rad: float | None = 0.0
+    yaw_rate_rad_s: float | None = None
     origin_known: bool = True
     position_age_s: float = 0.05
     link_ok: bool = True
