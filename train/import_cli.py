@@ -3,7 +3,7 @@ table in train/cli.py; the sources are train/importer.py and train/import_log.py
 
     homing-train import --images DIR --positions poses.csv --calib calib.yaml --nest N,E
                         --out flight/
-    homing-train import --video v.mp4 --log flight.tlog --sync-offset S [--every-m 0.1]
+    homing-train import --video v.mp4 --log flight.tlog|.bin --sync-offset S|auto [--every-m 0.1]
                         --calib calib.yaml [--nest N,E] --out flight/
 """
 
