@@ -137,10 +137,10 @@ def add_flight_arguments(p: argparse.ArgumentParser) -> None:
     f.add_argument("--gazes", type=int, default=1, metavar="K",
                    help="gaze rolls per look, averaged as vectors (1: the paper's single "
                         "gaze; K must divide 90, e.g. 9 = every 40 deg)")
-    f.add_argument("--attitude-unwarp", action="store_true", default=True,
+    f.add_argument("--attitude-unwarp", action="store_true", default=False,
                    help="unwarp each look through maps compensated for the vehicle's roll and "
                         "pitch at the frame's capture time (ATTITUDE), the level view the "
-                        "network learned (default: on; docs/onboard.md)")
+                        "network learned (default: off; docs/onboard.md says when to use it)")
     f.add_argument("--no-attitude-unwarp", dest="attitude_unwarp", action="store_false",
                    default=argparse.SUPPRESS,
                    help="unwarp level, whatever the attitude (as before issue 17)")

@@ -109,10 +109,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "docs/sitl.md)")
     c = add_camera_arguments(p)
     c.add_argument("--no-camera", action="store_true", help="autopilot only, no camera stream")
-    c.add_argument("--camera-attitude", action=argparse.BooleanOptionalAction, default=True,
+    c.add_argument("--camera-attitude", action=argparse.BooleanOptionalAction, default=False,
                    help="the camera tilts with the vehicle's roll and pitch (which follow its "
-                        "acceleration), as ATTITUDE reports them (default; --no-camera-attitude:"
-                        " a level camera)")
+                        "acceleration), as ATTITUDE reports them (default: a level camera)")
     f = p.add_argument_group("fault injection (docs/faults.md)")
     f.add_argument("--faults", metavar="FILE", help="a seeded, timed fault schedule (YAML)")
     f.add_argument("--fault-log", metavar="FILE",

@@ -348,7 +348,7 @@ def test_pipeline_looks_with_k_gazes_through_the_engine(exported, dataset) -> No
     view = dataset.view(30)
 
     class Fixed(Unwarper):       # the pipeline's unwarp stage returns the dataset's view
-        def remap(self, window):
+        def remap(self, window, maps=None):
             return view
 
     one, nine = Pipeline(LENS, engine), Pipeline(LENS, engine, gazes=9)

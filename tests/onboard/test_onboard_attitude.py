@@ -104,14 +104,14 @@ def _parse(argv: list[str]):
     return parse_with_config(parser, base + argv).args
 
 
-def test_attitude_unwarp_is_on_by_default_and_can_be_turned_off(tmp_path: Path) -> None:
-    assert _parse([]).attitude_unwarp is True
+def test_attitude_unwarp_is_off_by_default_and_can_be_turned_on(tmp_path: Path) -> None:
+    assert _parse([]).attitude_unwarp is False
     assert _parse(["--attitude-unwarp"]).attitude_unwarp is True
     assert _parse(["--no-attitude-unwarp"]).attitude_unwarp is False
     cfg = tmp_path / "onboard.toml"
-    cfg.write_text("attitude_unwarp = false\n")
-    assert _parse(["--config", str(cfg)]).attitude_unwarp is False
-    assert _parse(["--config", str(cfg), "--attitude-unwarp"]).attitude_unwarp is True
+    cfg.write_text("attitude_unwarp = true\n")
+    assert _parse(["--config", str(cfg)]).attitude_unwarp is True
+    assert _parse(["--config", str(cfg), "--no-attitude-unwarp"]).attitude_unwarp is False
 
 
 # --- the controller's look --------------------------------------------------------------------

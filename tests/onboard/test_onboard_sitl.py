@@ -234,13 +234,15 @@ def test_recorded_flight_cut_by_sigkill_trains(sitl, pilot, tmp_path: Path) -> N
 def test_homes_with_a_tilting_camera_compensating_its_attitude(small_model, tmp_path: Path
                                                                ) -> None:
     """`homing-sitl run --camera-attitude` (the camera tilts with the vehicle) and
-    homing-onboard's default attitude-compensated unwarp, from takeoff: home, every look
-    logged with the roll and pitch at its capture time, and unwarped through the tilted maps."""
+    homing-onboard's attitude-compensated unwarp (--attitude-unwarp), from takeoff: home, every
+    look logged with the roll and pitch at its capture time, and unwarped through the tilted
+    maps."""
     start = (NEST_ENU[0] + START_OFFSET_EN[0], NEST_ENU[1] + START_OFFSET_EN[1])
     log = tmp_path / "homing.jsonl"
     with SitlProcess("--camera-attitude", world=WORLD, seed=SEED, start=start,
                      camera_size=SIZE) as s:
-        proc = _onboard(s, small_model, log, "--takeoff", str(ALT_M), "--max-steps", "40")
+        proc = _onboard(s, small_model, log, "--takeoff", str(ALT_M), "--max-steps", "40",
+                        "--attitude-unwarp")
         code, err = finish(proc, 150)
         end = truth(s)[-1]
     records = read_log(log)
