@@ -58,16 +58,23 @@ def _yaw(text: str) -> str | float:
                                          ) from None
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_pattern_arguments(p: argparse.ArgumentParser, pattern: str | None = None) -> None:
+    """--world, --seed and the learning pattern (`pattern`: its default; None: required), as
+    pattern_offsets takes them; shared by learning-flight and recording."""
     p.add_argument("--world", choices=KINDS, default="forest", help="world kind (default forest)")
     p.add_argument("--seed", type=int, default=1, help="world seed (default 1)")
-    p.add_argument("--world-file", type=Path, default=None,
-                   help="fly in this saved world instead of --world/--seed")
-    p.add_argument("--pattern", choices=("grid", "spiral"), required=True)
+    p.add_argument("--pattern", choices=("grid", "spiral"), required=pattern is None,
+                   default=pattern)
     p.add_argument("--spacing", type=float, default=1.0, metavar="M",
                    help="grid spacing in metres (default 1)")
     p.add_argument("--grid-size", type=float, default=10.0, metavar="M",
                    help="grid side in metres (default 10: 10 x 10 points at 1 m)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_pattern_arguments(p)
+    p.add_argument("--world-file", type=Path, default=None,
+                   help="fly in this saved world instead of --world/--seed")
     p.add_argument("--out", type=Path, required=True, help="flight folder to create")
     p.add_argument("--size", type=int, default=1080, metavar="PX",
                    help="raw frame size of the simulated lens (default 1080)")

@@ -37,9 +37,9 @@ from homing.deploy import conventions as cv
 from homing.deploy.formats.calib import save_calibration
 from homing.deploy.formats.progress import Progress
 from homing.sitl.conditions import add_conditions_argument, load_conditions
-from homing.sitl.learning_flight import pattern_offsets
+from homing.sitl.learning_flight import add_pattern_arguments, pattern_offsets
 from homing.sitl.render import DEFAULT_HEIGHT_M, CameraPose, Renderer, default_lens
-from homing.sitl.world import KINDS, WorldError, build_world
+from homing.sitl.world import WorldError, build_world
 
 POSITION_HZ: Final = 10.0
 ATTITUDE_HZ: Final = 20.0
@@ -104,11 +104,7 @@ def write_tlog(path: Path, t_boot: NDArray, north_east: NDArray, down: NDArray,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--world", choices=KINDS, default="forest")
-    p.add_argument("--seed", type=int, default=1, help="world seed (default 1)")
-    p.add_argument("--pattern", choices=("grid", "spiral"), default="spiral")
-    p.add_argument("--spacing", type=float, default=1.0, help="grid spacing, m")
-    p.add_argument("--grid-size", type=float, default=10.0, help="grid side, m")
+    add_pattern_arguments(p, "spiral")
     p.add_argument("--size", type=int, default=480, help="raw frame size, px (default 480)")
     p.add_argument("--fps", type=float, default=10.0, help="video frame rate (default 10)")
     p.add_argument("--speed", type=float, default=0.5, help="flight speed, m/s (default 0.5)")
